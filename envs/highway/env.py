@@ -1,0 +1,413 @@
+"""The highway environment: reset, step, events, reward and metrics as pure functions.
+
+One call of ``step`` advances the scene by ``config.dt`` (0.1 s), in the original's order: the ego
+moves first (by the kinematic bicycle, or to a given trajectory point), then traffic reacts to the
+new ego position with IDM and MOBIL and moves, then events (collision, leaving the road, arrival,
+time limit), the passed-cars bookkeeping and the reward are evaluated on the new scene.
+
+Reward per step (weights in ``EnvParams``):
+    progress      ``reward_progress`` x change of floor(distance along the road / 10 m)
+                  (+1 for every 10 m gained, -1 when falling back below a multiple);
+    destination   ``reward_destination`` on arrival without a crash;
+    crash         ``reward_crash`` on an ego-traffic collision;
+    out of road   ``reward_out_of_road`` when the ego footprint crosses a road edge;
+    pass car      ``reward_pass_car`` x change in the number of vehicles counted as passed
+                  (a vehicle counts once it has been ahead of the ego and is then behind it,
+                  within ``perception_range_m``; it stops counting if it gets ahead again);
+    timeout       ``reward_timeout`` when the time limit is reached.
+
+A step on a finished episode (``state.done``) changes nothing and returns zero reward, so a
+fixed-length scan over an episode that ends early freezes at its last state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from envs import ego as ego_lib
+from envs import road as road_lib
+from envs import traffic as traffic_lib
+from envs.geometry import box_corners, boxes_overlap
+from envs.highway.config import EnvParams, HighwayConfig, default_params
+from envs.highway.state import Ego, EnvState
+from envs.road import Road
+
+METRIC_NAMES = ("success", "road_completion", "collision", "passed_cars", "timeout", "mean_speed")
+REWARD_TERMS = ("progress", "destination", "crash", "out_of_road", "pass_car", "timeout")
+EGO_FEATURES = 6
+VEHICLE_FEATURES = 5
+
+
+def sample_road(key: jax.Array, config: HighwayConfig) -> Road:
+    """Draw the road of one episode (lane count, lane width, block lengths).
+
+    With ``config.num_maps > 0`` the road is one of a fixed set of ``num_maps`` roads generated
+    from ``config.map_seed``, picked uniformly by ``key``.
+    """
+    if config.num_maps > 0:
+        index = jax.random.randint(key, (), 0, config.num_maps)
+        key = jax.random.fold_in(jax.random.PRNGKey(config.map_seed), index)
+    lanes_key, width_key, blocks_key = jax.random.split(key, 3)
+    counts = jnp.asarray(config.lane_counts, jnp.int32)
+    num_lanes = counts[jax.random.randint(lanes_key, (), 0, len(config.lane_counts))]
+    lane_width = jax.random.uniform(
+        width_key, (), minval=config.lane_width_range_m[0], maxval=config.lane_width_range_m[1]
+    )
+    lo, hi = config.block_length_range_m
+    blocks = jax.random.uniform(blocks_key, (config.num_blocks,), minval=lo, maxval=hi)
+    block_ends = config.first_block_m + jnp.concatenate([jnp.zeros((1,)), jnp.cumsum(blocks)])
+    return Road(
+        num_lanes=num_lanes, lane_width=lane_width, length=block_ends[-1], block_ends=block_ends
+    )
+
+
+class HighwayEnv:
+    """Multi-lane dense-traffic highway (functional API; batch with ``jax.vmap``).
+
+    Actions are ``[steer, accel]`` in [-1, 1]^2 (see ``envs.ego.bicycle_step``); out-of-range
+    values are clipped and non-finite values replaced (``envs.ego.sanitize_action``).
+    """
+
+    action_size = 2
+
+    def __init__(self, config: HighwayConfig | None = None):
+        self.config = config if config is not None else HighwayConfig()
+
+    # ------------------------------------------------------------------ spaces
+
+    @property
+    def vector_size(self) -> int:
+        """Length of the vector observation."""
+        return EGO_FEATURES + VEHICLE_FEATURES * self.config.num_nearest
+
+    @property
+    def observation_shape(self) -> tuple[int, ...] | dict[str, tuple[int, ...]]:
+        """Shape of one observation (a dict of shapes in ``"both"`` mode)."""
+        bev = (self.config.bev.size_px, self.config.bev.size_px, 5)
+        if self.config.observation == "vector":
+            return (self.vector_size,)
+        if self.config.observation == "bev":
+            return bev
+        return {"vector": (self.vector_size,), "bev": bev}
+
+    @property
+    def observation_dtype(self) -> Any:
+        """dtype of one observation (float32 vector, uint8 BEV; a dict in ``"both"`` mode)."""
+        if self.config.observation == "vector":
+            return jnp.float32
+        if self.config.observation == "bev":
+            return jnp.uint8
+        return {"vector": jnp.float32, "bev": jnp.uint8}
+
+    def default_params(self) -> EnvParams:
+        """Default traced parameters."""
+        return default_params()
+
+    # ------------------------------------------------------------------ reset
+
+    def reset_state(self, key: jax.Array, params: EnvParams) -> EnvState:
+        """A new episode's state, without computing the observation."""
+        c = self.config
+        road_key, speed_key, lane_key, traffic_key = jax.random.split(key, 4)
+        road = sample_road(road_key, c)
+        lane_speeds = params.lane_speed_mean + params.lane_speed_spread * jax.random.uniform(
+            speed_key, (c.max_lanes,), minval=-1.0, maxval=1.0
+        )
+        if c.ego_spawn_lane >= 0:
+            ego_lane = jnp.asarray(c.ego_spawn_lane, jnp.int32)
+        else:
+            ego_lane = jax.random.randint(lane_key, (), 0, road.num_lanes)
+        ego_s = jnp.asarray(c.ego_spawn_s_m, jnp.float32)
+        ego_xy = road_lib.to_world(road, ego_s, road_lib.lane_center(road, ego_lane))
+        zero = jnp.zeros((), jnp.float32)
+        ego = Ego(
+            x=ego_xy[0],
+            y=ego_xy[1],
+            heading=road_lib.heading_at(road, ego_s),
+            speed=zero,
+            accel=zero,
+            steer=zero,
+        )
+        traffic = traffic_lib.spawn_traffic(
+            traffic_key, c, params, road, lane_speeds, ego_s, ego_lane
+        )
+        pose = jnp.stack([traffic.x, traffic.y, traffic.heading], axis=-1)
+        time_limit = jnp.ceil(road.length / c.time_limit_speed / c.dt).astype(jnp.int32)
+        false = jnp.zeros((), bool)
+        return EnvState(
+            road=road,
+            lane_speeds=lane_speeds,
+            traffic=traffic,
+            ego=ego,
+            ego_history=jnp.tile(ego_xy[None], (c.ego_history_len, 1)),
+            traffic_history=jnp.tile(pose[None], (3, 1, 1)),
+            traffic_history_valid=jnp.tile(traffic.valid[None], (3, 1)),
+            step=jnp.zeros((), jnp.int32),
+            time_limit=time_limit,
+            start_s=ego_s,
+            progress_units=jnp.zeros((), jnp.int32),
+            passed_count=jnp.zeros((), jnp.int32),
+            speed_sum=zero,
+            crashed=false,
+            out_of_road=false,
+            arrived=false,
+            done=false,
+        )
+
+    def reset(self, key: jax.Array, params: EnvParams) -> tuple[Any, EnvState]:
+        """Start an episode. Returns ``(obs, state)``."""
+        state = self.reset_state(key, params)
+        return self.observe(state, params), state
+
+    # ------------------------------------------------------------------ step
+
+    def step(
+        self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
+    ) -> tuple[Any, EnvState, jax.Array, jax.Array, jax.Array, dict]:
+        """Advance one ``dt`` with a control action ``[steer, accel]`` in [-1, 1]^2.
+
+        Returns:
+            ``(obs, state, reward, terminated, truncated, info)``; ``info`` holds
+            ``"reward_terms"`` and ``"metrics"`` (episode metrics, final on the last step) and
+            the event flags.
+        """
+        action = jnp.asarray(action)
+        if action.shape != (self.action_size,):
+            raise ValueError(
+                f"HighwayEnv.step expects one action of shape ({self.action_size},) "
+                f"[steer, accel] in [-1, 1]; got shape {action.shape}. Batch with jax.vmap."
+            )
+        state, reward, terminated, truncated, info = self.transition(
+            key, state, lambda ego: ego_lib.bicycle_step(self.config, ego, action), params
+        )
+        return self.observe(state, params), state, reward, terminated, truncated, info
+
+    def step_to(
+        self, key: jax.Array, state: EnvState, position: jax.Array, params: EnvParams
+    ) -> tuple[Any, EnvState, jax.Array, jax.Array, jax.Array, dict]:
+        """Advance one ``dt`` moving the ego to ``position`` (2,) in world m (skill execution)."""
+        state, reward, terminated, truncated, info = self.transition(
+            key, state, lambda ego: ego_lib.follow_pose(self.config, ego, position), params
+        )
+        return self.observe(state, params), state, reward, terminated, truncated, info
+
+    def transition(
+        self,
+        key: jax.Array,
+        state: EnvState,
+        move_ego: Callable[[Ego], Ego],
+        params: EnvParams,
+    ) -> tuple[EnvState, jax.Array, jax.Array, jax.Array, dict]:
+        """One simulation step without the observation: the building block of every step.
+
+        Args:
+            key: PRNG key (the dynamics are deterministic today; kept for stochastic models).
+            state: current state.
+            move_ego: maps the ego state to the next one (bicycle, trajectory point, ...).
+            params: traced parameters.
+
+        Returns:
+            ``(state, reward, terminated, truncated, info)``.
+        """
+        del key
+        c = self.config
+        road = state.road
+        ego = move_ego(state.ego)
+        ego_s, ego_d = road_lib.to_frenet(road, jnp.stack([ego.x, ego.y]))
+        traffic = traffic_lib.step_traffic(
+            c,
+            params,
+            road,
+            state.lane_speeds,
+            state.traffic,
+            ego_s,
+            ego_d,
+            ego.speed,
+            c.ego_length_m,
+            c.ego_width_m,
+        )
+
+        # Events on the new scene.
+        ego_box = jnp.stack(
+            [ego.x, ego.y, ego.heading, jnp.float32(c.ego_length_m), jnp.float32(c.ego_width_m)]
+        )
+        traffic_box = jnp.stack(
+            [traffic.x, traffic.y, traffic.heading, traffic.length, traffic.width], axis=-1
+        )
+        crashed = jnp.any(traffic.valid & boxes_overlap(ego_box[None], traffic_box))
+        corners = box_corners(
+            ego.x, ego.y, ego.heading, jnp.float32(c.ego_length_m), jnp.float32(c.ego_width_m)
+        )
+        corner_s, corner_d = road_lib.to_frenet(road, corners)
+        right, left = road_lib.edges(road)
+        out_of_road = jnp.any(corner_d < right) | jnp.any(corner_d > left) | jnp.any(corner_s < 0)
+        arrived = (ego_s >= road.length - c.arrival_margin_m) & ~out_of_road & ~crashed
+        step = state.step + 1
+        failed = crashed | out_of_road
+        timed_out = (step >= state.time_limit) & ~failed & ~arrived
+
+        # Passed-cars bookkeeping within the perception range.
+        dist = jnp.hypot(traffic.x - ego.x, traffic.y - ego.y)
+        seen = traffic.valid & (dist <= c.perception_range_m)
+        ahead = traffic.s > ego_s
+        seen_ahead = traffic.seen_ahead | (seen & ahead)
+        passed = jnp.where(seen, seen_ahead & ~ahead, traffic.passed)
+        traffic = traffic.replace(seen_ahead=seen_ahead, passed=passed)
+        passed_count = jnp.sum(passed).astype(jnp.int32)
+
+        units = jnp.floor((ego_s - state.start_s) / params.progress_unit_m).astype(jnp.int32)
+        terms = {
+            "progress": params.reward_progress * (units - state.progress_units),
+            "destination": params.reward_destination * arrived,
+            "crash": params.reward_crash * crashed,
+            "out_of_road": params.reward_out_of_road * out_of_road,
+            "pass_car": params.reward_pass_car * (passed_count - state.passed_count),
+            "timeout": params.reward_timeout * timed_out,
+        }
+        terms = {k: jnp.asarray(v, jnp.float32) for k, v in terms.items()}
+        reward = sum(terms.values())
+
+        pose = jnp.stack([traffic.x, traffic.y, traffic.heading], axis=-1)
+        xy = jnp.stack([ego.x, ego.y])
+        new_state = EnvState(
+            road=road,
+            lane_speeds=state.lane_speeds,
+            traffic=traffic,
+            ego=ego,
+            ego_history=jnp.concatenate([state.ego_history[1:], xy[None]], axis=0),
+            traffic_history=jnp.concatenate([pose[None], state.traffic_history[:2]], axis=0),
+            traffic_history_valid=jnp.concatenate(
+                [traffic.valid[None], state.traffic_history_valid[:2]], axis=0
+            ),
+            step=step,
+            time_limit=state.time_limit,
+            start_s=state.start_s,
+            progress_units=units,
+            passed_count=passed_count,
+            speed_sum=state.speed_sum + ego.speed,
+            crashed=crashed,
+            out_of_road=out_of_road,
+            arrived=arrived,
+            done=failed | arrived | timed_out,
+        )
+        # A finished episode stays frozen.
+        frozen = state.done
+        new_state = jax.tree_util.tree_map(
+            lambda old, new: jnp.where(frozen, old, new), state, new_state
+        )
+        reward = jnp.where(frozen, 0.0, reward)
+        terms = {k: jnp.where(frozen, 0.0, v) for k, v in terms.items()}
+        terminated, truncated = self._end_flags(new_state)
+        info = {
+            "reward_terms": terms,
+            "metrics": self.metrics(new_state),
+            "crashed": new_state.crashed,
+            "out_of_road": new_state.out_of_road,
+            "arrived": new_state.arrived,
+            "timeout": self._timed_out(new_state),
+        }
+        return new_state, reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ episode bookkeeping
+
+    def _timed_out(self, state: EnvState) -> jax.Array:
+        terminal = state.crashed | state.out_of_road | state.arrived
+        return (state.step >= state.time_limit) & ~terminal
+
+    def _end_flags(self, state: EnvState) -> tuple[jax.Array, jax.Array]:
+        terminal = state.crashed | state.out_of_road | state.arrived
+        timed_out = self._timed_out(state)
+        if self.config.timeout_is_terminal:
+            return terminal | timed_out, jnp.zeros((), bool)
+        return terminal, timed_out
+
+    def metrics(self, state: EnvState) -> dict[str, jax.Array]:
+        """Episode metrics so far (final on the episode's last step).
+
+        ``success``: arrived without crash or leaving the road; ``road_completion``: fraction of
+        the route from the spawn point to the arrival zone covered, in [0, 1]; ``collision``:
+        crashed or left the road (the original counts both); ``passed_cars``; ``timeout``;
+        ``mean_speed``: mean ego speed over the episode's steps, m/s.
+        """
+        c = self.config
+        ego_s, _ = road_lib.to_frenet(state.road, jnp.stack([state.ego.x, state.ego.y]))
+        route = state.road.length - c.arrival_margin_m - state.start_s
+        completion = jnp.clip((ego_s - state.start_s) / route, 0.0, 1.0)
+        completion = jnp.where(state.arrived, 1.0, completion)
+        f32 = jnp.float32
+        return {
+            "success": (state.arrived & ~state.crashed & ~state.out_of_road).astype(f32),
+            "road_completion": completion.astype(f32),
+            "collision": (state.crashed | state.out_of_road).astype(f32),
+            "passed_cars": state.passed_count.astype(f32),
+            "timeout": self._timed_out(state).astype(f32),
+            "mean_speed": (state.speed_sum / jnp.maximum(state.step, 1)).astype(f32),
+        }
+
+    # ------------------------------------------------------------------ observation
+
+    def observe(self, state: EnvState, params: EnvParams) -> Any:
+        """The observation of ``state`` in the configured mode."""
+        del params
+        mode = self.config.observation
+        if mode == "vector":
+            return vector_observation(self.config, state)
+        from envs.raster import render_bev  # the raster is only imported when it is used
+
+        bev = render_bev(self.config, state)
+        if mode == "bev":
+            return bev
+        return {"vector": vector_observation(self.config, state), "bev": bev}
+
+
+def vector_observation(config: HighwayConfig, state: EnvState) -> jax.Array:
+    """Compact vector observation, float32 of length 6 + 5 K.
+
+    Ego features: speed / v_max, heading relative to the road (rad), lateral offset from the
+    current lane centre / lane width, distances to the right and left road edges / 10 m, and the
+    remaining fraction of the road. Then the K = ``num_nearest`` nearest valid vehicles within
+    ``perception_range_m``, nearest first, each [present, dx / R, dy / R, relative heading (rad),
+    speed / v_max] in the ego frame (x ahead, y left, R the perception range); absent slots are 0.
+    """
+    road, ego, traffic = state.road, state.ego, state.traffic
+    s, d = road_lib.to_frenet(road, jnp.stack([ego.x, ego.y]))
+    lane = road_lib.lane_index(road, d)
+    right, left = road_lib.edges(road)
+    rel_heading = ego.heading - road_lib.heading_at(road, s)
+    ego_feat = jnp.stack(
+        [
+            ego.speed / config.ego_max_speed,
+            jnp.arctan2(jnp.sin(rel_heading), jnp.cos(rel_heading)),
+            (d - road_lib.lane_center(road, lane)) / road.lane_width,
+            (d - right) / 10.0,
+            (left - d) / 10.0,
+            jnp.clip((road.length - s) / road.length, 0.0, 1.0),
+        ]
+    )
+    dx, dy = traffic.x - ego.x, traffic.y - ego.y
+    cos, sin = jnp.cos(ego.heading), jnp.sin(ego.heading)
+    fx, fy = cos * dx + sin * dy, -sin * dx + cos * dy
+    dist = jnp.hypot(dx, dy)
+    visible = traffic.valid & (dist <= config.perception_range_m)
+    k = min(config.num_nearest, traffic.x.shape[0])
+    _, nearest = jax.lax.top_k(-jnp.where(visible, dist, jnp.inf), k)
+    r = config.perception_range_m
+    dh = traffic.heading - ego.heading
+    feats = jnp.stack(
+        [
+            jnp.ones_like(fx),
+            fx / r,
+            fy / r,
+            jnp.arctan2(jnp.sin(dh), jnp.cos(dh)),
+            traffic.speed / config.ego_max_speed,
+        ],
+        axis=-1,
+    )[nearest]
+    feats = feats * visible[nearest][:, None]
+    if k < config.num_nearest:
+        feats = jnp.concatenate([feats, jnp.zeros((config.num_nearest - k, VEHICLE_FEATURES))])
+    return jnp.concatenate([ego_feat, feats.reshape(-1)]).astype(jnp.float32)
