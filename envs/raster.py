@@ -341,4 +341,8 @@ def render_bev(config: HighwayConfig, state: EnvState, *, method: str = "window"
         draw = lambda c, h, ln, w, v: draw_boxes_dense(c, h, ln, w, v, size, mpp, TRAFFIC)
     traffic = jax.vmap(draw)(centres, headings, lengths, widths, state.traffic_history_valid)
 
-    return jnp.concatenate([road[None], history[None], traffic], axis=0).transpose(1, 2, 0)
+    planes = jnp.concatenate([road[None], history[None], traffic], axis=0)  # (5, S, S)
+    # Materialise the planes before the channel-last transpose: fused into one loop, the
+    # interleaved uint8 writes cost more on CPU than the whole traffic raster.
+    planes = lax.optimization_barrier(planes)
+    return planes.transpose(1, 2, 0)

@@ -397,3 +397,39 @@ def test_the_window_holds_the_largest_footprint_at_any_rotation():
 def test_render_bev_rejects_an_unknown_method():
     with pytest.raises(ValueError, match="method"):
         raster.render_bev(small_config(), make_state(), method="fast")
+
+
+# ---------------------------------------------------------------------------------------------
+# With the real environment.
+
+
+def test_highway_bev_observation_is_200_by_200_by_5_uint8():
+    import envs
+
+    env, params = envs.make("highway", observation="bev")
+    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
+    assert env.observation_shape == (200, 200, 5) and env.observation_dtype == jnp.uint8
+    assert obs.shape == (200, 200, 5) and obs.dtype == jnp.uint8
+    np.testing.assert_array_equal(obs, jitted(env.config)(state))
+    # At reset the three traffic frames are the same pose.
+    assert obs[:, :, 2].any()
+    assert (obs[:, :, 2] == obs[:, :, 3]).all() and (obs[:, :, 3] == obs[:, :, 4]).all()
+
+
+def test_traffic_channels_shift_by_one_frame_per_env_step():
+    import envs
+
+    env, params = envs.make("highway", observation="bev", bev={"size_px": S})
+    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(1), params)
+    step = jax.jit(env.step)
+    brake = jnp.array([0.0, -1.0])  # the ego starts at rest and stays there: the window is fixed
+    changed = False
+    for i in range(4):
+        new_obs, new_state, *_ = step(jax.random.PRNGKey(i), state, brake, params)
+        assert float(new_state.ego.x) == float(state.ego.x)
+        new_obs, obs = np.asarray(new_obs), np.asarray(obs)
+        np.testing.assert_array_equal(new_obs[:, :, 3], obs[:, :, 2])
+        np.testing.assert_array_equal(new_obs[:, :, 4], obs[:, :, 3])
+        changed |= bool((new_obs[:, :, 2] != obs[:, :, 2]).any())
+        obs, state = new_obs, new_state
+    assert changed  # the traffic did move, so the check above compared different frames
