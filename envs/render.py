@@ -84,6 +84,13 @@ def render_rgb(
         (size_px, size_px, 3) uint8: background, grey road, white lane lines (edges solid,
         separators dashed), blue traffic at t, the ego in dark red, the trajectory in dark blue.
     """
+    if trajectory is not None:
+        trajectory = jnp.asarray(trajectory, jnp.float32)
+        if trajectory.ndim != 2 or trajectory.shape[1] < 2:
+            raise ValueError(
+                f"render_rgb: trajectory must have shape (T, >=2) with world x, y in its first "
+                f"two columns; got shape {trajectory.shape}."
+            )
     ego_xy = jnp.stack([state.ego.x, state.ego.y])
     heading = state.ego.heading
     on_road, on_line = raster.road_masks(state.road, ego_xy, heading, size_px, meters_per_px)
@@ -113,12 +120,6 @@ def render_rgb(
     image = _paint(image, jnp.asarray(ego_body), EGO)
 
     if trajectory is not None:
-        trajectory = jnp.asarray(trajectory, jnp.float32)
-        if trajectory.ndim != 2 or trajectory.shape[1] < 2:
-            raise ValueError(
-                f"render_rgb: trajectory must have shape (T, >=2) with world x, y in its first "
-                f"two columns; got shape {trajectory.shape}."
-            )
         points = raster.world_to_ego(ego_xy, heading, trajectory[:, :2])  # (T, 2)
         t = jnp.linspace(0.0, 1.0, TRAJECTORY_SAMPLES_PER_SEGMENT, endpoint=False)[None, :, None]
         line = points[:-1, None, :] + t * (points[1:, None, :] - points[:-1, None, :])
