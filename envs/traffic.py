@@ -1,8 +1,10 @@
 """Rule-based traffic: IDM car following, MOBIL lane changes, per-lane neighbour search.
 
 All models are pure functions. ``idm_acceleration`` and ``mobil_accepts`` work on one vehicle (or
-broadcast over any batch shape); ``neighbours`` finds leaders and followers for all vehicles of one
-scene at once with masked reductions over an (M, M) table, with no Python loop over vehicles.
+broadcast over any batch shape). The neighbour search sorts the scene once by longitudinal
+position and links each lane's occupants (``lane_links``), so the leader and follower of every
+vehicle in any lane are gathers (``neighbours``): no Python loop over vehicles and no pairwise
+table.
 """
 
 from __future__ import annotations
@@ -95,7 +97,7 @@ def mobil_accepts(
 
 
 class Neighbours(NamedTuple):
-    """Nearest vehicle ahead and behind each vehicle in a set of lanes.
+    """Nearest vehicle ahead and behind each vehicle, in one lane per vehicle.
 
     Attributes:
         leader: (M,) int32 index of the leader, or -1.
@@ -110,44 +112,78 @@ class Neighbours(NamedTuple):
     follower_gap: jax.Array
 
 
-def neighbours(
-    s: jax.Array, length: jax.Array, present: jax.Array, related: jax.Array
-) -> Neighbours:
-    """Leaders and followers among ``related`` vehicles, by longitudinal position.
+class LaneLinks(NamedTuple):
+    """Per-lane "next occupant" links over the vehicles sorted by longitudinal position.
+
+    With the order fixed once per step, the leader of any vehicle in any lane is one gather away:
+    O(M L) work after one O(M log M) sort, instead of an O(M² L) pairwise table.
+
+    Attributes:
+        order: (M,) vehicle indices by increasing s (absent vehicles last).
+        rank: (M,) position of each vehicle in ``order``.
+        next_pos: (M, L) sorted position of the nearest occupant of lane l strictly after
+            position k, or M.
+        prev_pos: (M, L) sorted position of the nearest occupant strictly before k, or -1.
+    """
+
+    order: jax.Array
+    rank: jax.Array
+    next_pos: jax.Array
+    prev_pos: jax.Array
+
+
+def sort_by_position(s: jax.Array, present: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(order, rank)`` of vehicles by increasing ``s`` (m); absent vehicles go last."""
+    m = s.shape[0]
+    order = jnp.argsort(jnp.where(present, s, jnp.inf), stable=True).astype(jnp.int32)
+    rank = jnp.zeros((m,), jnp.int32).at[order].set(jnp.arange(m, dtype=jnp.int32))
+    return order, rank
+
+
+def lane_links(order: jax.Array, rank: jax.Array, occupied: jax.Array) -> LaneLinks:
+    """Build ``LaneLinks`` for the lane membership ``occupied``, (M, L) bool."""
+    m, num_lanes = occupied.shape
+    occ = occupied[order]
+    pos = jnp.arange(m, dtype=jnp.int32)[:, None]
+    after = jax.lax.cummin(jnp.where(occ, pos, m), axis=0, reverse=True)
+    before = jax.lax.cummax(jnp.where(occ, pos, -1), axis=0)
+    next_pos = jnp.concatenate([after[1:], jnp.full((1, num_lanes), m, jnp.int32)])
+    prev_pos = jnp.concatenate([jnp.full((1, num_lanes), -1, jnp.int32), before[:-1]])
+    return LaneLinks(order, rank, next_pos, prev_pos)
+
+
+def neighbours(links: LaneLinks, s: jax.Array, length: jax.Array, lane: jax.Array) -> Neighbours:
+    """Leader and follower of every vehicle among the occupants of its query lane.
 
     Args:
+        links: lane links of the scene.
         s: (M,) longitudinal centre positions, m.
         length: (M,) body lengths, m.
-        present: (M,) bool, vehicle exists.
-        related: (M, M) bool, ``related[i, j]``: j is in a lane that i looks into.
+        lane: (M,) int32 lane to search for each vehicle.
 
     Returns:
-        ``Neighbours`` for every i. Ties (equal s) are broken by index so that two vehicles side
-        by side in one lane still see each other.
+        ``Neighbours``; a vehicle is never its own neighbour, gaps are bumper to bumper.
     """
     m = s.shape[0]
-    idx = jnp.arange(m)
-    ds = s[None, :] - s[:, None]  # (M, M) s_j - s_i
-    mask = related & present[None, :] & (idx[None, :] != idx[:, None])
-    ahead = (ds > 0) | ((ds == 0) & (idx[None, :] > idx[:, None]))
-    half = 0.5 * (length[None, :] + length[:, None])
-    ahead_dist = jnp.where(mask & ahead, ds, jnp.inf)
-    behind_dist = jnp.where(mask & ~ahead, -ds, jnp.inf)
-    leader = jnp.argmin(ahead_dist, axis=1)
-    follower = jnp.argmin(behind_dist, axis=1)
-    has_leader = jnp.isfinite(jnp.min(ahead_dist, axis=1))
-    has_follower = jnp.isfinite(jnp.min(behind_dist, axis=1))
-    leader_gap = jnp.where(
-        has_leader, jnp.take_along_axis(ahead_dist - half, leader[:, None], 1)[:, 0], _FAR
-    )
-    follower_gap = jnp.where(
-        has_follower, jnp.take_along_axis(behind_dist - half, follower[:, None], 1)[:, 0], _FAR
-    )
-    return Neighbours(
-        leader=jnp.where(has_leader, leader, -1).astype(jnp.int32),
-        leader_gap=leader_gap,
-        follower=jnp.where(has_follower, follower, -1).astype(jnp.int32),
-        follower_gap=follower_gap,
+    lane = jnp.clip(lane, 0, links.next_pos.shape[1] - 1)[:, None]
+    k_next = jnp.take_along_axis(links.next_pos[links.rank], lane, axis=1)[:, 0]
+    k_prev = jnp.take_along_axis(links.prev_pos[links.rank], lane, axis=1)[:, 0]
+    leader = jnp.where(k_next < m, links.order[jnp.minimum(k_next, m - 1)], -1)
+    follower = jnp.where(k_prev >= 0, links.order[jnp.maximum(k_prev, 0)], -1)
+
+    def gap(j, sign):
+        jj = jnp.maximum(j, 0)
+        return jnp.where(j >= 0, sign * (s[jj] - s) - 0.5 * (length + length[jj]), _FAR)
+
+    return Neighbours(leader, gap(leader, 1.0), follower, gap(follower, -1.0))
+
+
+def nearer_leader(a: Neighbours, b: Neighbours) -> Neighbours:
+    """Per vehicle, the closer of two leaders (followers are kept from ``a``)."""
+    use_b = b.leader_gap < a.leader_gap
+    return a._replace(
+        leader=jnp.where(use_b, b.leader, a.leader),
+        leader_gap=jnp.where(use_b, b.leader_gap, a.leader_gap),
     )
 
 
@@ -208,75 +244,66 @@ def step_traffic(
 ) -> Traffic:
     """Advance all traffic vehicles by one step of ``config.dt``.
 
-    The ego takes part as an obstacle (a leader or follower other vehicles react to) but its own
-    motion is not computed here. Vehicles that leave the road end become invalid.
+    The ego takes part as an obstacle (a leader or follower other vehicles react to; its own
+    motion is not computed here). Vehicles drive at their lane's target speed with IDM behind the
+    nearer leader of the lane they are in and the lane they change into, decide lane changes by
+    MOBIL every ``mobil_period`` (desynchronised timers) and move laterally with a first-order,
+    rate-limited approach to the new lane centre. Vehicles that leave the road become invalid.
 
     Returns:
         The new ``Traffic``.
     """
     n = traffic.s.shape[0]
-    dt = config.dt
     max_lanes = config.max_lanes
-    # Scene = traffic plus the ego as the last entry.
+    # The scene is the traffic plus the ego as entry n.
     s = jnp.append(traffic.s, ego_s)
     d = jnp.append(traffic.d, ego_d)
     v = jnp.append(traffic.speed, ego_speed)
     length = jnp.append(traffic.length, ego_length)
     width = jnp.append(traffic.width, ego_width)
     present = jnp.append(traffic.valid, True)
-    ego_lane = road_lib.lane_index(road, ego_d)
-    lane = jnp.append(traffic.lane, ego_lane)
+    lane = jnp.append(traffic.lane, road_lib.lane_index(road, ego_d))
+    desired = jnp.append(lane_speeds[traffic.lane], ego_speed)  # the ego "desires" its speed
 
-    occupied = lane_occupancy(road, d, width, lane, max_lanes)  # (M, L)
-    current = road_lib.lane_index(road, d)
-    lanes = jnp.arange(max_lanes)
-    # Each vehicle follows the nearest leader in the lane it is in and the lane it changes into.
-    looks = (lanes[None, :] == current[:, None]) | (lanes[None, :] == lane[:, None])
-    related = jnp.any(looks[:, None, :] & occupied[None, :, :], axis=-1)
-    own = neighbours(s, length, present, related)
+    order, rank = sort_by_position(s, present)
+    occupied = lane_occupancy(road, d, width, lane, max_lanes) & present[:, None]
+    links = lane_links(order, rank, occupied)
+    in_lane = neighbours(links, s, length, lane)
+    own = nearer_leader(in_lane, neighbours(links, s, length, road_lib.lane_index(road, d)))
 
-    def accel_behind(leader, gap, speed, desired):
-        v_lead = _gather(v, leader, 0.0)
-        return _idm(params, speed, desired, gap, speed - v_lead)
+    def idm_behind(j, gap, speed, desired_speed):
+        return _idm(params, speed, desired_speed, gap, speed - _gather(v, j, 0.0))
 
-    desired = lane_speeds[traffic.lane]
-    accel_self_old = accel_behind(own.leader[:n], own.leader_gap[:n], traffic.speed, desired)
-    desired_all = jnp.append(desired, ego_speed)  # the ego "desires" its own speed
+    accel_old = idm_behind(own.leader, own.leader_gap, v, desired)[:n]
 
-    def in_lane_of(target_lane: jax.Array) -> jax.Array:
-        # related[i, j] = j occupies target_lane[i]; the ego's own row is unused.
-        rel = occupied[:, target_lane].T  # (n, M)
-        return jnp.concatenate([rel, jnp.zeros((1, n + 1), bool)], axis=0)
-
-    # Followers in the vehicle's own lane (the "old follower" of MOBIL).
-    cur = neighbours(s, length, present, in_lane_of(traffic.lane))
-    lane_settled = jnp.abs(traffic.d - road_lib.lane_center(road, traffic.lane)) < 0.2
-    decide = traffic.valid & lane_settled & (traffic.decision_timer <= 0.0) & (traffic.speed > 1.0)
+    # MOBIL towards the left (+1) and right (-1) lanes.
+    settled = jnp.abs(traffic.d - road_lib.lane_center(road, traffic.lane)) < 0.2
+    decide = traffic.valid & settled & (traffic.decision_timer <= 0.0) & (traffic.speed > 1.0)
+    of, of_gap = in_lane.follower[:n], in_lane.follower_gap[:n]
+    own_lead, own_gap = in_lane.leader[:n], in_lane.leader_gap[:n]
+    v_of, des_of = _gather(v, of, 0.0), _gather(desired, of, 1.0)
+    # Old follower: behind this vehicle now, behind this vehicle's leader after the change.
+    a_of_old = _idm(params, v_of, des_of, of_gap, v_of - traffic.speed)
+    gap_of_new = jnp.where(own_lead >= 0, of_gap + own_gap + traffic.length, 2 * _FAR)
+    a_of_new = idm_behind(own_lead, gap_of_new, v_of, des_of)
 
     def candidate(offset: int):
         target = traffic.lane + offset
-        ok = (target >= 0) & (target < road.num_lanes)
-        tgt = jnp.clip(target, 0, max_lanes - 1)
-        nb = neighbours(s, length, present, in_lane_of(tgt))
+        possible = (target >= 0) & (target < road.num_lanes)
+        target = jnp.clip(target, 0, max_lanes - 1)
+        nb = neighbours(links, s, length, jnp.append(target, 0))
         lead, lead_gap = nb.leader[:n], nb.leader_gap[:n]
-        foll, foll_gap = nb.follower[:n], nb.follower_gap[:n]
-        a_self_new = accel_behind(lead, lead_gap, traffic.speed, lane_speeds[tgt])
+        nf, nf_gap = nb.follower[:n], nb.follower_gap[:n]
+        a_new = idm_behind(lead, lead_gap, traffic.speed, lane_speeds[target])
         # New follower: behind the new leader now, behind this vehicle after the change.
-        v_nf, des_nf = _gather(v, foll, 0.0), _gather(desired_all, foll, 1.0)
-        gap_nf_old = jnp.where(lead >= 0, foll_gap + lead_gap + traffic.length, 2 * _FAR)
-        a_nf_old = _idm(params, v_nf, des_nf, gap_nf_old, v_nf - _gather(v, lead, 0.0))
-        a_nf_new = _idm(params, v_nf, des_nf, foll_gap, v_nf - traffic.speed)
-        # Old follower: behind this vehicle now, behind its current leader after the change.
-        of, of_gap = cur.follower[:n], cur.follower_gap[:n]
-        v_of, des_of = _gather(v, of, 0.0), _gather(desired_all, of, 1.0)
-        a_of_old = _idm(params, v_of, des_of, of_gap, v_of - traffic.speed)
-        own_lead, own_gap = cur.leader[:n], cur.leader_gap[:n]
-        gap_of_new = jnp.where(own_lead >= 0, of_gap + own_gap + traffic.length, 2 * _FAR)
-        a_of_new = _idm(params, v_of, des_of, gap_of_new, v_of - _gather(v, own_lead, 0.0))
-        has_nf, has_of = foll >= 0, of >= 0
+        v_nf, des_nf = _gather(v, nf, 0.0), _gather(desired, nf, 1.0)
+        gap_nf_old = jnp.where(lead >= 0, nf_gap + lead_gap + traffic.length, 2 * _FAR)
+        a_nf_old = idm_behind(lead, gap_nf_old, v_nf, des_nf)
+        a_nf_new = _idm(params, v_nf, des_nf, nf_gap, v_nf - traffic.speed)
+        has_nf, has_of = nf >= 0, of >= 0
         accept = mobil_accepts(
-            a_self_new,
-            accel_self_old,
+            a_new,
+            accel_old,
             jnp.where(has_nf, a_nf_new, 0.0),
             jnp.where(has_nf, a_nf_old, 0.0),
             jnp.where(has_of, a_of_new, 0.0),
@@ -285,57 +312,45 @@ def step_traffic(
             gain_threshold=params.mobil_gain_threshold,
             safe_braking=params.mobil_safe_braking,
         )
-        # Never merge into a gap that is already shorter than half the jam distance.
-        room = (lead_gap > 0.5 * params.idm_min_gap) & (foll_gap > 0.5 * params.idm_min_gap)
-        return ok & accept & room & decide, a_self_new - accel_self_old, tgt
+        # Never merge into a gap shorter than half the jam distance.
+        room = (lead_gap > 0.5 * params.idm_min_gap) & (nf_gap > 0.5 * params.idm_min_gap)
+        return possible & accept & room & decide, a_new - accel_old, target
 
-    go_left, gain_left, tgt_left = candidate(+1)
-    go_right, gain_right, tgt_right = candidate(-1)
-    prefer_left = go_left & (~go_right | (gain_left >= gain_right))
+    go_left, gain_left, left = candidate(+1)
+    go_right, gain_right, right = candidate(-1)
+    take_left = go_left & (~go_right | (gain_left >= gain_right))
     changes = go_left | go_right
-    new_lane = jnp.where(prefer_left, tgt_left, jnp.where(go_right, tgt_right, traffic.lane))
+    new_lane = jnp.where(take_left, left, jnp.where(go_right, right, traffic.lane))
 
-    # Two vehicles changing into the same lane side by side: only the lower index goes.
-    idx = jnp.arange(n)
-    close = jnp.abs(traffic.s[:, None] - traffic.s[None, :]) < (
-        0.5 * (traffic.length[:, None] + traffic.length[None, :]) + params.idm_min_gap
+    # Two vehicles changing into the same lane next to each other: only the lower index goes.
+    into = jnp.append(changes, False)[:, None] & (
+        jnp.append(new_lane, -1)[:, None] == jnp.arange(max_lanes)[None, :]
     )
-    clash = (
-        changes[:, None]
-        & changes[None, :]
-        & (new_lane[:, None] == new_lane[None, :])
-        & close
-        & (idx[None, :] < idx[:, None])
-    )
-    changes = changes & ~jnp.any(clash, axis=1)
+    rivals = neighbours(lane_links(order, rank, into), s, length, jnp.append(new_lane, 0))
+    blocked = jnp.zeros((n,), bool)
+    for j, gap in ((rivals.leader, rivals.leader_gap), (rivals.follower, rivals.follower_gap)):
+        j, gap = j[:n], gap[:n]
+        blocked |= (j >= 0) & (j < jnp.arange(n)) & (gap < params.idm_min_gap)
+    changes = changes & ~blocked
     new_lane = jnp.where(changes, new_lane, traffic.lane)
-    timer = (
-        jnp.where(
-            traffic.decision_timer <= 0.0,
-            traffic.decision_timer + params.mobil_period,
-            traffic.decision_timer,
-        )
-        - dt
-    )
+    period_over = traffic.decision_timer <= 0.0
+    timer = traffic.decision_timer + jnp.where(period_over, params.mobil_period, 0.0) - config.dt
 
-    # Longitudinal: IDM behind the nearest leader of the current and target lane.
-    accel = jnp.clip(accel_self_old, -params.idm_decel_max, params.idm_accel_max)
-    speed = jnp.clip(traffic.speed + accel * dt, 0.0, params.traffic_max_speed)
-    ds = jnp.maximum(0.5 * (traffic.speed + speed) * dt, 0.0)
-    new_s = traffic.s + ds
+    # Longitudinal motion.
+    accel = jnp.clip(accel_old, -params.idm_decel_max, params.idm_accel_max)
+    speed = jnp.clip(traffic.speed + accel * config.dt, 0.0, params.traffic_max_speed)
+    new_s = traffic.s + 0.5 * (traffic.speed + speed) * config.dt
 
-    # Lateral: first-order approach to the centre of the target lane, rate limited.
-    target_d = road_lib.lane_center(road, new_lane)
+    # Lateral motion: first-order approach to the target lane centre, rate limited.
     lat_speed = jnp.clip(
-        (target_d - traffic.d) / params.lane_change_time,
+        (road_lib.lane_center(road, new_lane) - traffic.d) / params.lane_change_time,
         -params.lane_change_max_lateral_speed,
         params.lane_change_max_lateral_speed,
     )
-    new_d = traffic.d + lat_speed * dt
-    heading_frenet = jnp.arctan2(lat_speed, jnp.maximum(speed, 0.5))
+    new_d = traffic.d + lat_speed * config.dt
     valid = traffic.valid & (new_s - 0.5 * traffic.length < road.length)
     xy = road_lib.to_world(road, new_s, new_d)
-    heading = road_lib.heading_at(road, new_s) + heading_frenet
+    heading = road_lib.heading_at(road, new_s) + jnp.arctan2(lat_speed, jnp.maximum(speed, 0.5))
     return traffic.replace(
         s=new_s,
         d=new_d,

@@ -199,7 +199,7 @@ def test_auto_reset_contract(small):
     # Hard left steering drives off the road within a few seconds.
     action = jnp.array([1.0, 1.0])
     key = jax.random.PRNGKey(1)
-    for i in range(80):
+    for _ in range(80):
         key, k = jax.random.split(key)
         obs, new_state, reward, term, trunc, info = step(k, state, action, params)
         if bool(term | trunc):

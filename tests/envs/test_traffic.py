@@ -58,26 +58,56 @@ def test_mobil_politeness_weighs_the_followers():
     assert not traffic.mobil_accepts(*args, politeness=0.5, gain_threshold=0.2, safe_braking=2.0)
 
 
+def _links(s, present, lane, num_lanes=2):
+    occupied = (lane[:, None] == jnp.arange(num_lanes)[None, :]) & present[:, None]
+    order, rank = traffic.sort_by_position(s, present)
+    return traffic.lane_links(order, rank, occupied)
+
+
 def test_neighbours_finds_nearest_leader_and_follower_per_lane():
     s = jnp.array([0.0, 10.0, 30.0, 15.0])
-    length = jnp.array([4.0, 4.0, 4.0, 4.0])
-    present = jnp.array([True, True, True, True])
+    length = jnp.full((4,), 4.0)
+    present = jnp.ones((4,), bool)
     lane = jnp.array([0, 0, 0, 1])
-    related = lane[:, None] == lane[None, :]
-    nb = traffic.neighbours(s, length, present, related)
+    nb = traffic.neighbours(_links(s, present, lane), s, length, lane)
     np.testing.assert_array_equal(nb.leader, [1, 2, -1, -1])
     np.testing.assert_array_equal(nb.follower, [-1, 0, 1, -1])
     np.testing.assert_allclose(nb.leader_gap[:2], [6.0, 16.0])
     np.testing.assert_allclose(nb.follower_gap[1:3], [6.0, 16.0])
+    # Looking into the other lane: vehicle 3 (s = 15) leads 0 and 1 and follows nobody there.
+    other = traffic.neighbours(_links(s, present, lane), s, length, jnp.array([1, 1, 1, 0]))
+    np.testing.assert_array_equal(other.leader, [3, 3, -1, 2])
+    np.testing.assert_array_equal(other.follower, [-1, -1, 3, 1])
 
 
-def test_neighbours_ignores_absent_vehicles():
+def test_neighbours_ignore_absent_vehicles():
     s = jnp.array([0.0, 10.0, 20.0])
     length = jnp.full((3,), 4.0)
     present = jnp.array([True, False, True])
-    related = jnp.ones((3, 3), bool)
-    nb = traffic.neighbours(s, length, present, related)
-    assert int(nb.leader[0]) == 2
+    lane = jnp.zeros((3,), jnp.int32)
+    nb = traffic.neighbours(_links(s, present, lane), s, length, lane)
+    assert int(nb.leader[0]) == 2 and int(nb.follower[2]) == 0
+
+
+def test_neighbours_agree_with_a_brute_force_search():
+    rng = np.random.default_rng(0)
+    m, num_lanes = 30, 4
+    s = jnp.asarray(rng.uniform(0, 200, m), jnp.float32)
+    present = jnp.asarray(rng.uniform(size=m) < 0.8)
+    lane = jnp.asarray(rng.integers(0, num_lanes, m), jnp.int32)
+    query = jnp.asarray(rng.integers(0, num_lanes, m), jnp.int32)
+    length = jnp.full((m,), 4.0)
+    nb = traffic.neighbours(_links(s, present, lane, num_lanes), s, length, query)
+    s_np, p_np, l_np = np.asarray(s), np.asarray(present), np.asarray(lane)
+    for i in range(m):
+        if not p_np[i]:
+            continue  # absent vehicles are sorted last and have no neighbours of interest
+        cand = [j for j in range(m) if j != i and p_np[j] and l_np[j] == int(query[i])]
+        ahead = [j for j in cand if s_np[j] > s_np[i]]
+        behind = [j for j in cand if s_np[j] < s_np[i]]
+        lead = min(ahead, key=lambda j: s_np[j]) if ahead else -1
+        foll = max(behind, key=lambda j: s_np[j]) if behind else -1
+        assert int(nb.leader[i]) == lead and int(nb.follower[i]) == foll
 
 
 def test_default_params_are_highway_env_idm_mobil():
