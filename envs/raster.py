@@ -29,7 +29,8 @@ Method. The road layer is computed per pixel in closed form (pixel -> world -> F
 largest footprint at this resolution) and the windows are scattered into the image with a max, so
 the cost grows with N·K² rather than N·S². ``draw_boxes_dense`` (every pixel against every
 vehicle) is kept as the reference and for ``benchmarks/bev_throughput.py``, which measures both:
-with 64 vehicles × 3 frames at 200 px the window scatter is over 10× faster on 2 CPU cores.
+with 64 vehicle slots × 3 frames at 200 px the window scatter is about 8× faster at batch 1 and
+about 40× faster at batch 16-64 on 2 CPU cores.
 """
 
 from __future__ import annotations

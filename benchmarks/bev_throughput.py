@@ -1,0 +1,232 @@
+"""BEV observation throughput: full 200×200×5 observations per second against batch size.
+
+    python -m benchmarks.bev_throughput [--batch-sizes 1 16 64 256] [--repeats 5]
+
+Measures, in one run on this machine:
+
+* ``render_bev`` (jit + vmap) on states from ``envs.make("highway")`` resets, 64 vehicle slots ×
+  3 frames, with the windowed scatter (the default) and the dense per-pixel method;
+* ``env.step`` with the BEV observation (simulation + raster), vmapped;
+* highway-env's image observation (``highway-v0``, ``GrayscaleObservation`` 200×200, stack 4,
+  2 px/m so that the window spans the same 100 m, rendered by pygame with SDL's offscreen
+  driver), each call rendering one new frame;
+
+and prints a table and the ratio, and writes ``benchmarks/results/bev_throughput.json``. Compile
+time is reported apart; every timing blocks until the result is ready and is repeated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from envs import raster
+
+RESULTS = Path(__file__).resolve().parent / "results" / "bev_throughput.json"
+DENSE_MAX_BATCH = 64  # the dense method needs N·S² work per observation; larger batches only wait
+
+
+def _time_calls(fn, args, repeats: int, min_seconds: float) -> list[float]:
+    """Calls per second of ``fn(*args)``, one figure per repeat."""
+    rates = []
+    for _ in range(repeats):
+        calls, start = 0, time.perf_counter()
+        while True:
+            jax.block_until_ready(fn(*args))
+            calls += 1
+            elapsed = time.perf_counter() - start
+            if elapsed >= min_seconds:
+                break
+        rates.append(calls / elapsed)
+    return rates
+
+
+def _compile_and_time(fn, args, batch: int, repeats: int, min_seconds: float) -> dict[str, Any]:
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - start
+    rates = [batch * r for r in _time_calls(fn, args, repeats, min_seconds)]
+    return {
+        "compile_s": compile_s,
+        "per_s_median": statistics.median(rates),
+        "per_s_min": min(rates),
+        "per_s_max": max(rates),
+    }
+
+
+def bench_bev(batch_sizes: list[int], repeats: int, min_seconds: float) -> list[dict[str, Any]]:
+    env, params = envs.make("highway", observation="bev")
+    rows = []
+    for batch in batch_sizes:
+        keys = jax.random.split(jax.random.PRNGKey(batch), batch)
+        states = jax.jit(jax.vmap(env.reset_state, in_axes=(0, None)))(keys, params)
+        for method in ("window", "dense"):
+            if method == "dense" and batch > DENSE_MAX_BATCH:
+                continue
+            render = jax.jit(
+                jax.vmap(functools.partial(raster.render_bev, env.config, method=method))
+            )
+            row = {"what": f"render_bev ({method})", "batch": batch}
+            row.update(_compile_and_time(render, (states,), batch, repeats, min_seconds))
+            rows.append(row)
+            print(_format_row(row), flush=True)
+        step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+        actions = jnp.tile(jnp.array([0.0, 0.5]), (batch, 1))
+        row = {"what": "env.step + BEV obs", "batch": batch}
+        row.update(
+            _compile_and_time(step, (keys, states, actions, params), batch, repeats, min_seconds)
+        )
+        rows.append(row)
+        print(_format_row(row), flush=True)
+    return rows
+
+
+def bench_highway_env(repeats: int, min_seconds: float) -> dict[str, Any]:
+    # SDL's "offscreen" driver renders without a display. highway-env's EnvViewer turns drawing
+    # off altogether under the "dummy" driver, which would time black frames.
+    os.environ["SDL_VIDEODRIVER"] = "offscreen"
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    import gymnasium
+    import highway_env  # noqa: F401  (registers highway-v0)
+
+    config = {
+        "observation": {
+            "type": "GrayscaleObservation",
+            "observation_shape": (200, 200),
+            "stack_size": 4,
+            "weights": [0.2989, 0.5870, 0.1140],
+            "scaling": 2.0,  # px/m: 200 px span 100 m, the BEV's window
+        },
+        "offscreen_rendering": True,
+    }
+    env = gymnasium.make("highway-v0", config=config)
+    start = time.perf_counter()
+    obs, _ = env.reset(seed=0)
+    reset_s = time.perf_counter() - start
+    observation_type = env.unwrapped.observation_type
+    observe_rates = _time_calls(observation_type.observe, (), repeats, min_seconds)
+    step_rates = []
+    for _ in range(repeats):
+        calls, start = 0, time.perf_counter()
+        while time.perf_counter() - start < min_seconds:
+            _, _, terminated, truncated, _ = env.step(1)  # IDLE
+            calls += 1
+            if terminated or truncated:
+                env.reset()
+        step_rates.append(calls / (time.perf_counter() - start))
+    env.close()
+    mean_pixel = float(observation_type.obs[-1].mean())
+    if mean_pixel == 0.0:
+        raise RuntimeError("highway-env rendered black frames; its timing would be meaningless.")
+    return {
+        "what": "highway-env GrayscaleObservation 200x200x4",
+        "observation_shape": list(obs.shape),
+        "bytes_per_observation": int(obs.nbytes),
+        "first_reset_s": reset_s,
+        "observe_per_s_median": statistics.median(observe_rates),
+        "observe_per_s_min": min(observe_rates),
+        "observe_per_s_max": max(observe_rates),
+        "step_per_s_median": statistics.median(step_rates),
+        # A black frame would mean the offscreen renderer drew nothing (a known headless issue).
+        "mean_pixel_of_last_frame": mean_pixel,
+    }
+
+
+def _format_row(row: dict[str, Any]) -> str:
+    return (
+        f"{row['what']:<24} {row['batch']:>6} {row['compile_s']:>10.2f} "
+        f"{row['per_s_median']:>12,.0f} {row['per_s_min']:>10,.0f} {row['per_s_max']:>10,.0f}"
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16, 64, 256])
+    parser.add_argument("--repeats", type=int, default=5, help="timing repeats per row")
+    parser.add_argument("--min-seconds", type=float, default=1.0, help="seconds per repeat")
+    parser.add_argument("--skip-highway-env", action="store_true")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args(argv)
+
+    env, params = envs.make("highway", observation="bev")
+    obs_shape = env.observation_shape
+    bytes_per_obs = int(np.prod(obs_shape)) * np.dtype(np.uint8).itemsize
+    state = env.reset_state(jax.random.PRNGKey(0), params)
+    bytes_per_state = sum(int(x.nbytes) for x in jax.tree_util.tree_leaves(state))
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPU cores")
+    print(
+        f"BEV {obs_shape} uint8: {bytes_per_obs:,} bytes per observation "
+        f"(float32 as in the original: {4 * bytes_per_obs:,}); "
+        f"{env.config.max_vehicles} vehicle slots x 3 frames; the EnvState it is rendered "
+        f"from: {bytes_per_state:,} bytes"
+    )
+    header = (
+        f"{'what':<24} {'batch':>6} {'compile s':>10} {'per s (med)':>12} {'min':>10} {'max':>10}"
+    )
+    print(header)
+    print("-" * len(header))
+    rows = bench_bev(args.batch_sizes, args.repeats, args.min_seconds)
+
+    result: dict[str, Any] = {
+        "command": " ".join(
+            ["python", "-m", "benchmarks.bev_throughput", *(sys.argv[1:] if argv is None else argv)]
+        ),
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpu_count": os.cpu_count(),
+            "jax": jax.__version__,
+            "backend": jax.devices()[0].platform,
+            "load_average_1min_at_end": os.getloadavg()[0],
+        },
+        "observation_shape": list(obs_shape),
+        "bytes_per_observation": bytes_per_obs,
+        "bytes_per_env_state": bytes_per_state,
+        "rows": rows,
+    }
+    best = max(r["per_s_median"] for r in rows if r["what"] == "render_bev (window)")
+    single = (
+        next(
+            r["per_s_median"]
+            for r in rows
+            if r["what"] == "render_bev (window)" and r["batch"] == 1
+        )
+        if 1 in args.batch_sizes
+        else None
+    )
+    result["best_render_bev_per_s"] = best
+    if not args.skip_highway_env:
+        peer = bench_highway_env(args.repeats, args.min_seconds)
+        result["highway_env"] = peer
+        result["ratio_best_vs_highway_env_observe"] = best / peer["observe_per_s_median"]
+        print(
+            f"{peer['what']:<42} observe(): {peer['observe_per_s_median']:,.1f}/s "
+            f"(min {peer['observe_per_s_min']:,.1f}, max {peer['observe_per_s_max']:,.1f}); "
+            f"env.step: {peer['step_per_s_median']:,.1f}/s; mean pixel "
+            f"{peer['mean_pixel_of_last_frame']:.0f}"
+        )
+        ratio = result["ratio_best_vs_highway_env_observe"]
+        print(f"ratio, best render_bev batch vs highway-env observe(): {ratio:,.1f}x")
+        if single is not None:
+            result["ratio_batch1_vs_highway_env_observe"] = single / peer["observe_per_s_median"]
+            print(f"ratio at batch 1: {result['ratio_batch1_vs_highway_env_observe']:,.1f}x")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
