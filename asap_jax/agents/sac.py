@@ -1,0 +1,430 @@
+"""Soft Actor-Critic as released with ASAP-RL (DI-engine 0.2.3 `SACPolicy` / `PriorSAC`).
+
+Reference §7.2 fixes the losses; with a ~ π(·|s) the tanh-Gaussian, u its pre-tanh sample:
+
+    log π(a|s)  = log N(u; μ, σ) − Σ_d log(1 − tanh(u_d)² + 1e−6)
+    y           = r + γ (1 − terminated) (min_i Q'_i(s', a') − α log π(a'|s')),  a' ~ π(·|s')
+    L_critic    = Σ_i mean((Q_i(s, a) − y)²)                  (no ½, summed over both critics)
+    L_actor     = mean(α log π(ã|s) − min_i Q_i(s, ã)),   ã ~ π(·|s) reparameterised
+    L_alpha     = −mean(log α · stop_gradient(log π(ã|s) + H_target)),   H_target = −dim(A)
+
+One update: critic step → actor step (against the updated critics) → α step → Polyak targets
+θ' ← (1 − τ) θ' + τ θ. With `prior_kl`, log π is replaced everywhere above by
+log N(u; μ, σ) − log N(u; μ_prior, σ_prior) (the tanh terms cancel; SPiRL-style KL to a frozen
+prior actor). With `freeze_actor_updates = N`, the first N updates leave the actor, α and their
+optimiser states untouched while the critics train (critic pretraining, reference §7.3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from asap_jax.agents import networks
+from asap_jax.types import Metrics, PyTree, Transition
+
+TANH_EPS = 1e-6  # the release's epsilon inside log(1 − tanh² + eps)
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Static SAC settings; defaults are the release's (reference §7.2).
+
+    Attributes:
+        gamma: discount per decision (per skill in the skill-space env).
+        tau: Polyak rate of the target critics, applied every update.
+        actor_lr, critic_lr, alpha_lr: Adam learning rates.
+        init_alpha: initial temperature α (learned in log space).
+        target_entropy: entropy target; None means −action_size.
+        architecture: "mlp" (vector obs), "light" (CPU images) or "paper" (§7.1 ConvQAC).
+        hidden_sizes: MLP widths for architecture "mlp".
+        freeze_actor_updates: for the first N updates, only the critics learn.
+        prior_kl: replace log π by the log-ratio to a frozen prior actor (needs prior params in
+            the state, see `SAC.init_from`).
+        max_grad_norm: optional global-norm gradient clipping (None = off, as released).
+    """
+
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    init_alpha: float = 0.2
+    target_entropy: float | None = None
+    architecture: str = "mlp"
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    freeze_actor_updates: int = 0
+    prior_kl: bool = False
+    max_grad_norm: float | None = None
+
+    def __post_init__(self):
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"SACConfig.gamma={self.gamma} must lie in [0, 1]")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"SACConfig.tau={self.tau} must lie in (0, 1]")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"SACConfig.{name}={getattr(self, name)} must be > 0")
+        if self.architecture not in networks.ARCHITECTURES:
+            raise ValueError(
+                f"SACConfig.architecture={self.architecture!r}; choose one of "
+                f"{networks.ARCHITECTURES}"
+            )
+        if not self.hidden_sizes or any(int(h) <= 0 for h in self.hidden_sizes):
+            raise ValueError(f"SACConfig.hidden_sizes={self.hidden_sizes} must be positive ints")
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+        if self.freeze_actor_updates < 0:
+            raise ValueError(
+                f"SACConfig.freeze_actor_updates={self.freeze_actor_updates} must be >= 0"
+            )
+        if self.max_grad_norm is not None and not self.max_grad_norm > 0:
+            raise ValueError(f"SACConfig.max_grad_norm={self.max_grad_norm} must be > 0 or None")
+
+
+@struct.dataclass
+class SACState:
+    """Everything one SAC learner owns; a pytree (vmappable over seeds, checkpointable).
+
+    Attributes:
+        actor_params, critic_params, target_critic_params: flax params (critic params carry a
+            leading axis of size 2, one slice per critic).
+        log_alpha: () float32, log temperature.
+        actor_opt_state, critic_opt_state, alpha_opt_state: Adam states.
+        prior_actor_params: frozen prior actor params for `prior_kl`, else None.
+        num_updates: () int32, updates done so far (drives `freeze_actor_updates`).
+    """
+
+    actor_params: PyTree
+    critic_params: PyTree
+    target_critic_params: PyTree
+    log_alpha: jax.Array
+    actor_opt_state: PyTree
+    critic_opt_state: PyTree
+    alpha_opt_state: PyTree
+    prior_actor_params: PyTree
+    num_updates: jax.Array
+
+
+class SAC(NamedTuple):
+    """SAC as a bundle of pure functions (see `make_sac`)."""
+
+    config: SACConfig
+    obs_shape: tuple[int, ...]
+    obs_dtype: Any
+    action_size: int
+    init: Callable[[jax.Array], SACState]
+    init_from: Callable[..., SACState]
+    act: Callable[[PyTree, jax.Array, jax.Array, bool], jax.Array]
+    update: Callable[[SACState, Transition, jax.Array], tuple[SACState, Metrics]]
+    actor_distribution: Callable[[PyTree, jax.Array], tuple[jax.Array, jax.Array]]
+    q_values: Callable[[PyTree, jax.Array, jax.Array], jax.Array]
+    policy_params: Callable[[SACState], PyTree]
+    actor: networks.Actor
+    critic: networks.TwinCritic
+
+
+def gaussian_log_prob(mu: jax.Array, log_std: jax.Array, u: jax.Array) -> jax.Array:
+    """log N(u; μ, exp(log_std)) summed over the last axis. Shapes (..., A) → (...)."""
+    z = (u - mu) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - _HALF_LOG_2PI, axis=-1)
+
+
+def tanh_log_prob(mu: jax.Array, log_std: jax.Array, u: jax.Array) -> jax.Array:
+    """log π(tanh(u)) of the tanh-Gaussian from the pre-tanh sample u; (..., A) → (...)."""
+    correction = jnp.sum(jnp.log(1.0 - jnp.tanh(u) ** 2 + TANH_EPS), axis=-1)
+    return gaussian_log_prob(mu, log_std, u) - correction
+
+
+def log_prob(
+    mu: jax.Array, log_std: jax.Array, action: jax.Array, *, pre_tanh: bool = False
+) -> jax.Array:
+    """Log-likelihood of a given action under the actor's tanh-Gaussian; (..., A) → (...).
+
+    For supervised actor pretraining on recovered skills.
+
+    Args:
+        mu, log_std: the actor's outputs (see `SAC.actor_distribution`).
+        action: a squashed action in (−1, 1), or the pre-tanh value if `pre_tanh`.
+        pre_tanh: if True, return the Gaussian log-density of the pre-tanh value (no tanh
+            correction), which is the release's pretraining target space.
+    """
+    if pre_tanh:
+        return gaussian_log_prob(mu, log_std, action)
+    u = jnp.arctanh(jnp.clip(action, -1.0 + TANH_EPS, 1.0 - TANH_EPS))
+    return tanh_log_prob(mu, log_std, u)
+
+
+def _adam(lr: float, max_grad_norm: float | None) -> optax.GradientTransformation:
+    if max_grad_norm is None:
+        return optax.adam(lr)
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr))
+
+
+def _check_like(name: str, given: PyTree, fresh: PyTree) -> None:
+    """Raises ValueError unless `given` has the structure and leaf shapes of `fresh`."""
+    if jax.tree.structure(given) != jax.tree.structure(fresh):
+        raise ValueError(
+            f"{name} does not match this SAC's network structure (architecture/hidden sizes?): "
+            f"got {jax.tree.structure(given)}, expected {jax.tree.structure(fresh)}"
+        )
+    for (path, g), f in zip(
+        jax.tree_util.tree_leaves_with_path(given), jax.tree.leaves(fresh), strict=True
+    ):
+        if np.shape(g) != np.shape(f):
+            raise ValueError(
+                f"{name}{jax.tree_util.keystr(path)} has shape {np.shape(g)}, expected "
+                f"{np.shape(f)} (observation shape / action size / architecture differ?)"
+            )
+
+
+def make_sac(
+    config: SACConfig, obs_shape: tuple[int, ...], obs_dtype: Any, action_size: int
+) -> SAC:
+    """Builds SAC for observations of `obs_shape`/`obs_dtype` and `action_size` actions.
+
+    Args:
+        config: static SAC settings.
+        obs_shape: one observation's shape, e.g. (obs_dim,) or (H, W, C).
+        obs_dtype: float32 or uint8.
+        action_size: number of action dimensions (actions in [−1, 1]).
+
+    Returns:
+        `SAC` whose functions are pure and jittable; observations carry a leading batch axis.
+    """
+    obs_shape = tuple(int(d) for d in obs_shape)
+    if action_size < 1:
+        raise ValueError(f"action_size={action_size} must be >= 1")
+    networks.validate_architecture(config.architecture, obs_shape)
+    actor = networks.Actor(action_size, config.architecture, config.hidden_sizes)
+    critic = networks.TwinCritic(config.architecture, config.hidden_sizes)
+    actor_opt = _adam(config.actor_lr, config.max_grad_norm)
+    critic_opt = _adam(config.critic_lr, config.max_grad_norm)
+    alpha_opt = optax.adam(config.alpha_lr)
+    target_entropy = (
+        -float(action_size) if config.target_entropy is None else float(config.target_entropy)
+    )
+
+    def check_obs(obs: jax.Array) -> None:
+        if tuple(obs.shape[1:]) != obs_shape:
+            raise ValueError(
+                f"SAC expects observations of shape (batch, *{obs_shape}), got {obs.shape}"
+            )
+
+    def actor_distribution(actor_params: PyTree, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(B, *obs_shape) → mu, log_std, each (B, action_size), of the pre-tanh Gaussian."""
+        check_obs(obs)
+        return actor.apply(actor_params, obs)
+
+    def q_values(critic_params: PyTree, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """Twin Q values (2, B) of (obs (B, ...), action (B, A))."""
+        check_obs(obs)
+        return critic.apply(critic_params, obs, action)
+
+    def act(
+        actor_params: PyTree, obs: jax.Array, key: jax.Array, deterministic: bool = False
+    ) -> jax.Array:
+        """Actions (B, A) in (−1, 1): tanh of a sample, or tanh(μ) when `deterministic`."""
+        mu, log_std = actor_distribution(actor_params, obs)
+        if deterministic:
+            return jnp.tanh(mu)
+        return jnp.tanh(mu + jnp.exp(log_std) * jax.random.normal(key, mu.shape))
+
+    def init(key: jax.Array) -> SACState:
+        """Fresh networks, optimisers, α = init_alpha."""
+        return init_from(key)
+
+    def init_from(
+        key: jax.Array,
+        actor_params: PyTree | None = None,
+        critic_params: PyTree | None = None,
+        target_critic_params: PyTree | None = None,
+        prior_actor_params: PyTree | None = None,
+    ) -> SACState:
+        """Initial state from given networks (double initialisation, reference §7.3).
+
+        Networks not given are freshly initialised; the target critics default to the given
+        critics; optimiser states are fresh, log α restarts at log(init_alpha) and the update
+        counter at 0 (so `freeze_actor_updates` counts from this state).
+
+        Args:
+            key: PRNG key for the networks that are not given.
+            actor_params: e.g. from supervised actor pretraining.
+            critic_params: e.g. from critic pretraining (a SACState's `critic_params`).
+            target_critic_params: defaults to `critic_params` when that is given.
+            prior_actor_params: frozen prior for `prior_kl` (required then; ignored otherwise).
+        """
+        actor_key, critic_key = jax.random.split(key)
+        dummy_obs = jnp.zeros((1, *obs_shape), obs_dtype)
+        dummy_action = jnp.zeros((1, action_size), jnp.float32)
+        fresh_actor = actor.init(actor_key, dummy_obs)
+        fresh_critic = critic.init(critic_key, dummy_obs, dummy_action)
+        if actor_params is None:
+            actor_params = fresh_actor
+        _check_like("actor_params", actor_params, fresh_actor)
+        if critic_params is None:
+            critic_params = fresh_critic
+        _check_like("critic_params", critic_params, fresh_critic)
+        if target_critic_params is None:
+            target_critic_params = critic_params
+        _check_like("target_critic_params", target_critic_params, fresh_critic)
+        if config.prior_kl:
+            if prior_actor_params is None:
+                raise ValueError(
+                    "SACConfig.prior_kl=True needs the frozen prior actor: build the state with "
+                    "sac.init_from(key, ..., prior_actor_params=pretrained_actor_params)"
+                )
+            _check_like("prior_actor_params", prior_actor_params, fresh_actor)
+        else:
+            prior_actor_params = None
+        log_alpha = jnp.asarray(math.log(config.init_alpha), jnp.float32)
+        return SACState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=target_critic_params,
+            log_alpha=log_alpha,
+            actor_opt_state=actor_opt.init(actor_params),
+            critic_opt_state=critic_opt.init(critic_params),
+            alpha_opt_state=alpha_opt.init(log_alpha),
+            prior_actor_params=prior_actor_params,
+            num_updates=jnp.zeros((), jnp.int32),
+        )
+
+    def sample_with_log_prob(
+        actor_params: PyTree, prior_params: PyTree, obs: jax.Array, key: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """Reparameterised a = tanh(u) (B, A) and its log π (B,) (or KL log-ratio)."""
+        mu, log_std = actor.apply(actor_params, obs)
+        u = mu + jnp.exp(log_std) * jax.random.normal(key, mu.shape)
+        if config.prior_kl:
+            prior_mu, prior_log_std = jax.lax.stop_gradient(actor.apply(prior_params, obs))
+            logp = gaussian_log_prob(mu, log_std, u) - gaussian_log_prob(prior_mu, prior_log_std, u)
+        else:
+            logp = tanh_log_prob(mu, log_std, u)
+        return jnp.tanh(u), logp
+
+    def update(state: SACState, batch: Transition, key: jax.Array) -> tuple[SACState, Metrics]:
+        """One SAC gradient update on a batch of B transitions.
+
+        Args:
+            state: learner state.
+            batch: `Transition` with leading axis B: obs (B, *obs_shape), action (B, A),
+                reward (B,), next_obs (B, *obs_shape), terminated (B,) in {0, 1}.
+            key: PRNG key.
+
+        Returns:
+            New state and scalar metrics: critic_loss, actor_loss, alpha_loss, alpha, entropy
+            (−mean log π of fresh actions), q_mean (mean Q of batch actions), target_q_mean,
+            actor_frozen (1 while `freeze_actor_updates` holds the actor).
+        """
+        check_obs(batch.obs)
+        if batch.action.shape[1:] != (action_size,):
+            raise ValueError(
+                f"batch.action has shape {batch.action.shape}, expected (batch, {action_size})"
+            )
+        next_key, actor_key = jax.random.split(key)
+        alpha = jnp.exp(state.log_alpha)
+
+        # 1. critic step against the soft target from the online actor's a' ~ π(·|s').
+        next_action, next_logp = sample_with_log_prob(
+            state.actor_params, state.prior_actor_params, batch.next_obs, next_key
+        )
+        next_q = critic.apply(state.target_critic_params, batch.next_obs, next_action)
+        soft_next_v = jnp.min(next_q, axis=0) - alpha * next_logp
+        target = batch.reward + config.gamma * (1.0 - batch.terminated) * soft_next_v
+        target = jax.lax.stop_gradient(target)
+
+        def critic_loss_fn(critic_params: PyTree) -> tuple[jax.Array, jax.Array]:
+            q = critic.apply(critic_params, batch.obs, batch.action)  # (2, B)
+            return jnp.sum(jnp.mean((q - target[None]) ** 2, axis=1)), q
+
+        (critic_loss, q), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
+            state.critic_params
+        )
+        critic_updates, critic_opt_state = critic_opt.update(
+            critic_grads, state.critic_opt_state, state.critic_params
+        )
+        critic_params = optax.apply_updates(state.critic_params, critic_updates)
+
+        # 2. actor step against the updated critics; α is a constant here.
+        def actor_loss_fn(actor_params: PyTree) -> tuple[jax.Array, jax.Array]:
+            new_action, logp = sample_with_log_prob(
+                actor_params, state.prior_actor_params, batch.obs, actor_key
+            )
+            q_new = jnp.min(critic.apply(critic_params, batch.obs, new_action), axis=0)
+            return jnp.mean(alpha * logp - q_new), logp
+
+        (actor_loss, logp), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
+            state.actor_params
+        )
+        actor_updates, new_actor_opt_state = actor_opt.update(
+            actor_grads, state.actor_opt_state, state.actor_params
+        )
+        new_actor_params = optax.apply_updates(state.actor_params, actor_updates)
+
+        # 3. temperature step in log space with log π detached.
+        logp_detached = jax.lax.stop_gradient(logp)
+
+        def alpha_loss_fn(log_alpha: jax.Array) -> jax.Array:
+            return -jnp.mean(log_alpha * (logp_detached + target_entropy))
+
+        alpha_loss, alpha_grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
+        alpha_updates, new_alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state)
+        new_log_alpha = optax.apply_updates(state.log_alpha, alpha_updates)
+
+        # Critic pretraining: actor, α and their Adam moments stay as they were.
+        frozen = state.num_updates < config.freeze_actor_updates
+
+        def keep_if_frozen(new: PyTree, old: PyTree) -> PyTree:
+            return jax.tree.map(lambda n, o: jnp.where(frozen, o, n), new, old)
+
+        # 4. Polyak target update, every update (also while the actor is frozen).
+        target_critic_params = optax.incremental_update(
+            critic_params, state.target_critic_params, config.tau
+        )
+        new_state = SACState(
+            actor_params=keep_if_frozen(new_actor_params, state.actor_params),
+            critic_params=critic_params,
+            target_critic_params=target_critic_params,
+            log_alpha=keep_if_frozen(new_log_alpha, state.log_alpha),
+            actor_opt_state=keep_if_frozen(new_actor_opt_state, state.actor_opt_state),
+            critic_opt_state=critic_opt_state,
+            alpha_opt_state=keep_if_frozen(new_alpha_opt_state, state.alpha_opt_state),
+            prior_actor_params=state.prior_actor_params,
+            num_updates=state.num_updates + 1,
+        )
+        metrics = {
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
+            "alpha_loss": alpha_loss,
+            "alpha": alpha,
+            "entropy": -jnp.mean(logp),
+            "q_mean": jnp.mean(q),
+            "target_q_mean": jnp.mean(target),
+            "actor_frozen": frozen.astype(jnp.float32),
+        }
+        return new_state, metrics
+
+    return SAC(
+        config=config,
+        obs_shape=obs_shape,
+        obs_dtype=obs_dtype,
+        action_size=int(action_size),
+        init=init,
+        init_from=init_from,
+        act=act,
+        update=update,
+        actor_distribution=actor_distribution,
+        q_values=q_values,
+        policy_params=lambda state: state.actor_params,
+        actor=actor,
+        critic=critic,
+    )

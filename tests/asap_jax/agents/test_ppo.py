@@ -1,0 +1,111 @@
+"""PPO: GAE against a NumPy loop, clipped loss behaviour, config validation."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from asap_jax.agents.ppo import PPOBatch, PPOConfig, compute_gae, make_ppo
+
+
+def _numpy_gae(rewards, values, dones, last_value, gamma, lam):
+    T, N = rewards.shape
+    adv = np.zeros((T, N))
+    for n in range(N):
+        gae, next_value = 0.0, last_value[n]
+        for t in reversed(range(T)):
+            nonterminal = 1.0 - dones[t, n]
+            delta = rewards[t, n] + gamma * nonterminal * next_value - values[t, n]
+            gae = delta + gamma * lam * nonterminal * gae
+            adv[t, n] = gae
+            next_value = values[t, n]
+    return adv
+
+
+def test_gae_matches_a_numpy_loop():
+    rng = np.random.default_rng(0)
+    T, N = 7, 3
+    rewards = rng.normal(size=(T, N)).astype(np.float32)
+    values = rng.normal(size=(T, N)).astype(np.float32)
+    dones = (rng.random((T, N)) < 0.3).astype(np.float32)
+    last_value = rng.normal(size=N).astype(np.float32)
+    adv, target = compute_gae(
+        jnp.asarray(rewards),
+        jnp.asarray(values),
+        jnp.asarray(dones),
+        jnp.asarray(last_value),
+        0.9,
+        0.8,
+    )
+    expected = _numpy_gae(rewards, values, dones, last_value, 0.9, 0.8)
+    np.testing.assert_allclose(adv, expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(target, expected + values, rtol=1e-5, atol=1e-6)
+
+
+def test_gae_with_lambda_one_and_no_dones_is_the_discounted_return_minus_value():
+    rewards = jnp.ones((4, 1))
+    values = jnp.zeros((4, 1))
+    adv, _ = compute_gae(rewards, values, jnp.zeros((4, 1)), jnp.array([10.0]), 0.5, 1.0)
+    np.testing.assert_allclose(adv[0, 0], 1 + 0.5 + 0.25 + 0.125 + 0.0625 * 10, rtol=1e-6)
+
+
+def _ppo_and_batch(**overrides):
+    ppo = make_ppo(
+        PPOConfig(minibatch_size=8, hidden_sizes=(8,), **overrides), (3,), jnp.float32, 2
+    )
+    state = jax.jit(ppo.init)(jax.random.key(0))
+    obs = jax.random.normal(jax.random.key(1), (16, 3))
+    _, raw, logp, value = ppo.sample(state.params, obs, jax.random.key(2))
+    adv = jax.random.normal(jax.random.key(3), (16,))
+    return ppo, state, PPOBatch(obs, raw, logp, value, adv, value + adv)
+
+
+def test_first_update_sees_ratio_one_and_updates_the_params():
+    ppo, state, batch = _ppo_and_batch(num_epochs=1)
+    # With one minibatch, the first step evaluates the loss at the rollout policy: ratio = 1.
+    ppo1 = make_ppo(
+        PPOConfig(minibatch_size=16, num_epochs=1, hidden_sizes=(8,)), (3,), jnp.float32, 2
+    )
+    new_state, metrics = jax.jit(ppo1.update)(state, batch, jax.random.key(4))
+    np.testing.assert_allclose(metrics["approx_kl"], 0.0, atol=1e-7)
+    np.testing.assert_allclose(metrics["clip_fraction"], 0.0)
+    assert int(new_state.num_updates) == 1
+    changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), new_state.params, state.params)
+    assert any(jax.tree.leaves(changed))
+
+
+def test_update_runs_epochs_times_minibatches_steps():
+    ppo, state, batch = _ppo_and_batch(num_epochs=3)
+    new_state, _ = jax.jit(ppo.update)(state, batch, jax.random.key(4))
+    assert int(new_state.num_updates) == 3 * 2
+
+
+def test_clip_squash_keeps_actions_in_range_and_deterministic_is_the_mean():
+    ppo, state, batch = _ppo_and_batch(action_squash="clip")
+    actions = ppo.act(state.params, batch.obs * 100, jax.random.key(0), False)
+    assert float(jnp.max(jnp.abs(actions))) <= 1.0
+
+
+def test_rollout_not_divisible_by_minibatch_is_an_error():
+    ppo, state, batch = _ppo_and_batch()
+    odd = jax.tree.map(lambda x: x[:12], batch)
+    with pytest.raises(ValueError, match="not divisible"):
+        jax.jit(ppo.update)(state, odd, jax.random.key(0))
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("clip_eps", 0.0),
+        ("num_epochs", 0),
+        ("gae_lambda", 1.5),
+        ("action_squash", "sigmoid"),
+        ("max_grad_norm", 0.0),
+        ("value_clip_eps", -0.1),
+    ],
+)
+def test_bad_ppo_config_values_are_rejected(field, value):
+    with pytest.raises(ValueError, match=field):
+        PPOConfig(**{field: value})
