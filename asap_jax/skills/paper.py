@@ -46,6 +46,22 @@ _GL_NODES = np.array([0.5 - math.sqrt(0.15), 0.5, 0.5 + math.sqrt(0.15)])
 _GL_WEIGHTS = np.array([5.0 / 18.0, 8.0 / 18.0, 5.0 / 18.0])
 
 
+def _cumsum(values: jax.Array) -> jax.Array:
+    """Cumulative sum of a short vector as a product with a constant triangular matrix.
+
+    For the few dozen entries used here this is one small dot, which XLA compiles and runs far
+    faster (especially under vmap and inside Jacobians) than a generic scan.
+    """
+    n = values.shape[-1]
+    return jnp.sum(values[:, None] * jnp.asarray(np.triu(np.ones((n, n))), values.dtype), axis=0)
+
+
+def _take(table: jax.Array, index: jax.Array) -> jax.Array:
+    """table[index] for a short 1-D table, as a one-hot contraction (no gather under vmap)."""
+    one_hot = index[:, None] == jnp.arange(table.shape[0])[None, :]
+    return jnp.sum(jnp.where(one_hot, table[None, :], 0.0), axis=1)
+
+
 def _check_range(name: str, value: tuple[float, float]) -> None:
     if len(value) != 2:
         raise ValueError(f"SkillSpace.{name} must be a (low, high) pair, got {value!r}.")
@@ -218,7 +234,7 @@ def speed_profile(
     t_grid = jnp.arange(2 * panels + 1, dtype=jnp.result_type(v0, float)) * (0.5 * h)
     v_grid = clamped(t_grid)
     panel = (h / 6.0) * (v_grid[0:-1:2] + 4.0 * v_grid[1::2] + v_grid[2::2])
-    distance = jnp.cumsum(panel)[space.num_speed_substeps - 1 :: space.num_speed_substeps]
+    distance = _cumsum(panel)[space.num_speed_substeps - 1 :: space.num_speed_substeps]
 
     t_steps = jnp.arange(1, space.horizon + 1, dtype=t_grid.dtype) * space.dt
     raw_speed = velocity(t_steps)
@@ -285,19 +301,22 @@ def generate(space: SkillSpace, theta: ArrayLike, v0: ArrayLike, a0: ArrayLike) 
     x_nodes = jnp.arange(n + 1, dtype=dtype) * step
     gl_x = x_nodes[:-1, None] + step * jnp.asarray(_GL_NODES, dtype)[None, :]
     gl_f = jnp.sqrt(1.0 + _path_slope(c2, c3, gl_x) ** 2)
-    seg_len = step * (gl_f @ jnp.asarray(_GL_WEIGHTS, dtype))
-    arc = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(seg_len)])  # (n + 1,) m
+    seg_len = step * jnp.sum(gl_f * jnp.asarray(_GL_WEIGHTS, dtype), axis=-1)
+    arc = jnp.concatenate([jnp.zeros((1,), dtype), _cumsum(seg_len)])  # (n + 1,) m
 
     # 4. invert the arc length: pick the interval, interpolate, then one Newton step on the
     # exact arc length inside the interval (quadratic convergence keeps it at ~1e-7 m).
     idx = jnp.sum(arc[None, 1:-1] < distance[:, None], axis=1)  # (T,) in [0, n - 1]
-    arc_lo = arc[idx]
-    frac = jnp.clip((distance - arc_lo) / seg_len[idx], 0.0, 1.0)
-    x_lo = x_nodes[idx]
+    arc_lo = _take(arc[:-1], idx)
+    frac = jnp.clip((distance - arc_lo) / _take(seg_len, idx), 0.0, 1.0)
+    x_lo = _take(x_nodes[:-1], idx)
     x_guess = x_lo + frac * step
     partial_x = x_lo[:, None] + (x_guess - x_lo)[:, None] * jnp.asarray(_GL_NODES, dtype)[None, :]
     partial = (x_guess - x_lo) * (
-        jnp.sqrt(1.0 + _path_slope(c2, c3, partial_x) ** 2) @ jnp.asarray(_GL_WEIGHTS, dtype)
+        jnp.sum(
+            jnp.sqrt(1.0 + _path_slope(c2, c3, partial_x) ** 2) * jnp.asarray(_GL_WEIGHTS, dtype),
+            axis=-1,
+        )
     )
     slope_guess = _path_slope(c2, c3, x_guess)
     x_proj = x_guess + (distance - arc_lo - partial) / jnp.sqrt(1.0 + slope_guess**2)

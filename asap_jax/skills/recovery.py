@@ -310,7 +310,9 @@ def _chord_distance(xy: jax.Array) -> jax.Array:
     pts = jnp.concatenate([jnp.zeros((1, 2), xy.dtype), xy], axis=0)
     sq = jnp.sum(jnp.diff(pts, axis=0) ** 2, axis=-1)
     step = jnp.where(sq > 0.0, jnp.sqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)
-    return jnp.cumsum(step)
+    return jnp.sum(
+        step[:, None] * jnp.asarray(np.triu(np.ones((step.shape[0],) * 2)), step.dtype), axis=0
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -421,13 +423,15 @@ def recover_one(
     return RecoveryResult(theta=theta, action=u, error=error, loss=loss, trajectory=traj)
 
 
+@functools.lru_cache(maxsize=32)
 def make_recovery(
     space: paper.SkillSpace, config: RecoveryConfig = RecoveryConfig()
 ) -> Callable[[ArrayLike, ArrayLike, ArrayLike, jax.Array], RecoveryResult]:
     """Returns ``recover_batch(segments, v0, a0, key) -> RecoveryResult``, jitted once.
 
     ``segments`` is (B, T, C), ``v0`` and ``a0`` are (B,); one key is split over the batch.
-    Calls with the same shapes and dtypes reuse the compiled program.
+    Calls with the same shapes and dtypes reuse the compiled program, and the factory is
+    memoised per (space, config), so every caller shares one compiled program.
     """
 
     def recover_batch(segments, v0, a0, key):
@@ -436,11 +440,6 @@ def make_recovery(
         return jax.vmap(functools.partial(recover_one, space, config))(segments, v0, a0, keys)
 
     return jax.jit(recover_batch)
-
-
-@functools.lru_cache(maxsize=32)
-def _cached_recovery(space: paper.SkillSpace, config: RecoveryConfig):
-    return make_recovery(space, config)
 
 
 def recover(
@@ -472,11 +471,11 @@ def recover(
     batch = segments.shape[0]
     v0 = jnp.broadcast_to(jnp.asarray(v0, segments.dtype), (batch,))
     a0 = jnp.broadcast_to(jnp.asarray(a0, segments.dtype), (batch,))
-    return _cached_recovery(space, config)(segments, v0, a0, key)
+    return make_recovery(space, config)(segments, v0, a0, key)
 
 
 def segment_demonstration(
-    world_states: ArrayLike, horizon: int
+    world_states: ArrayLike, horizon: int, dt: float = 0.1
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Cuts a demonstration into consecutive non-overlapping T-step segments.
 
@@ -487,6 +486,7 @@ def segment_demonstration(
     Args:
         world_states: (N, C ≥ 4) states at 0.1-s spacing, columns [x, y, heading, speed].
         horizon: T, steps per segment (static).
+        dt: state spacing in s (for the start acceleration).
 
     Returns:
         segments (M, T, 4) ego-frame [x, y, heading, speed] with M = (N − 1) // T;
@@ -504,8 +504,11 @@ def segment_demonstration(
             f"need at least horizon + 1 = {horizon + 1} states for one segment, "
             f"got {world_states.shape[0]}."
         )
-    states = world_states[:, :4]
-    dt = paper.SkillSpace().dt
+    return _segment(world_states[:, :4], horizon, num, dt)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _segment(states: jax.Array, horizon: int, num: int, dt: float):
     starts = jnp.arange(num) * horizon
     windows = states[starts[:, None] + 1 + jnp.arange(horizon)[None, :]]  # (M, T, 4)
     origins = states[starts][:, :3]
@@ -618,29 +621,38 @@ def _reference_recover_one(
     return params, cost
 
 
+@functools.lru_cache(maxsize=32)
 def make_reference_recovery(
     config: RecoveryConfig = RecoveryConfig(),
 ) -> Callable[[ArrayLike, ArrayLike | None, jax.Array], tuple[jax.Array, jax.Array]]:
     """Returns ``recover_batch(windows, v0, key) -> (params, cost)``, jitted once per shape.
 
-    ``v0=None`` re-derives the start speed from each window as the original does.
+    ``windows`` is (N, horizon + 1, 4); ``v0=None`` re-derives the start speeds from the windows
+    as the original does, in a separate small program, so both forms share one compiled solver.
     """
+
+    @jax.jit
+    def solve(windows, v0, key):
+        keys = jax.random.split(key, windows.shape[0])
+        return jax.vmap(functools.partial(_reference_recover_one, config))(windows, v0, keys)
 
     def recover_batch(windows, v0, key):
         windows = jnp.asarray(windows)
+        if windows.ndim != 3 or windows.shape[-1] != 4 or windows.shape[1] < 2:
+            raise ValueError(f"windows must have shape (N, horizon + 1, 4), got {windows.shape}.")
+        windows = windows.astype(jnp.result_type(windows, float))
         if v0 is None:
-            v0 = jax.vmap(_reference_v0)(windows)
-        keys = jax.random.split(key, windows.shape[0])
-        return jax.vmap(functools.partial(_reference_recover_one, config))(
-            windows, jnp.asarray(v0, windows.dtype), keys
-        )
+            v0 = _derive_reference_v0(windows)
+        v0 = jnp.broadcast_to(jnp.asarray(v0, windows.dtype), windows.shape[:1])
+        return solve(windows, v0, key)
 
-    return jax.jit(recover_batch)
+    recover_batch.solve = solve
+    return recover_batch
 
 
-@functools.lru_cache(maxsize=32)
-def _cached_reference_recovery(config: RecoveryConfig):
-    return make_reference_recovery(config)
+@jax.jit
+def _derive_reference_v0(windows: jax.Array) -> jax.Array:
+    return jax.vmap(_reference_v0)(windows)
 
 
 def recover_reference(
@@ -667,11 +679,6 @@ def recover_reference(
         params (N, 3) [lat_m, yaw_deg, v1 (m/s)], with v1 clipped by ``dynamic_constraint`` as
         the original does; cost (N,) the true (unsmoothed) L1 cost.
     """
-    windows = jnp.asarray(windows)
-    if windows.ndim != 3 or windows.shape[-1] != 4 or windows.shape[1] < 2:
-        raise ValueError(f"windows must have shape (N, horizon + 1, 4), got {windows.shape}.")
     if key is None:
         key = jax.random.key(0)
-    if v0 is not None:
-        v0 = jnp.broadcast_to(jnp.asarray(v0, jnp.result_type(windows, float)), windows.shape[:1])
-    return _cached_reference_recovery(config)(windows, v0, key)
+    return make_reference_recovery(config)(windows, v0, key)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike
 
 __all__ = [
@@ -48,6 +49,32 @@ def _num_path_points(horizon: int) -> int:
     # all 300, at a third of the cost for horizon 10.
     full = round(PATH_LENGTH_M / PATH_STEP_M)
     return min(full, round(horizon * MAX_STEP_DISTANCE_M / PATH_STEP_M) + 3)
+
+
+def _interp(x: jax.Array, xp: jax.Array, fp: jax.Array) -> jax.Array:
+    """np.interp(x, xp, fp) for increasing xp, by comparing against every knot.
+
+    Equal to np.interp inside [xp[0], xp[-1]] (including x == xp[j]) and clamped outside. The
+    all-pairs comparison plus one-hot contraction avoids the while-loop of a binary search,
+    which is slow to compile and to run under vmap.
+    """
+    n = xp.shape[0]
+    j = jnp.clip(jnp.sum(xp[None, :] <= x[:, None], axis=1) - 1, 0, n - 2)
+    one_hot = j[:, None] == jnp.arange(n - 1)[None, :]
+
+    def take(table: jax.Array) -> jax.Array:
+        return jnp.sum(jnp.where(one_hot, table[None, :], 0.0), axis=1)
+
+    x_lo, x_hi = take(xp[:-1]), take(xp[1:])
+    f_lo, f_hi = take(fp[:-1]), take(fp[1:])
+    w = jnp.clip((x - x_lo) / (x_hi - x_lo), 0.0, 1.0)
+    return f_lo + w * (f_hi - f_lo)
+
+
+def _cumsum(values: jax.Array) -> jax.Array:
+    # A constant triangular product: cheaper than a scan for these short vectors.
+    n = values.shape[-1]
+    return jnp.sum(values[:, None] * jnp.asarray(np.triu(np.ones((n, n))), values.dtype), axis=0)
 
 
 def generate(
@@ -90,7 +117,7 @@ def generate(
     yaw = jnp.concatenate([yaw, yaw[-1:]])
 
     # 4. cumulative polyline arc length.
-    arc = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(jnp.hypot(dx, dy))])
+    arc = jnp.concatenate([jnp.zeros((1,), dtype), _cumsum(jnp.hypot(dx, dy))])
 
     # 5. speed cubic over 3 s with zero end accelerations, distance at the executed steps.
     T = SPEED_HORIZON_S
@@ -101,12 +128,12 @@ def generate(
 
     # 6. per-step increments clipped to [0, 1 m], re-accumulated from 0.
     inc = jnp.clip(jnp.diff(dist), 0.0, MAX_STEP_DISTANCE_M)
-    s = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(inc)])
+    s = jnp.concatenate([jnp.zeros((1,), dtype), _cumsum(inc)])
 
     # 7. linear interpolation in arc length (np.interp semantics).
-    px = jnp.interp(s, arc, x)
-    py = jnp.interp(s, arc, y)
-    pyaw = jnp.interp(s, arc, yaw)
+    px = _interp(s, arc, x)
+    py = _interp(s, arc, y)
+    pyaw = _interp(s, arc, yaw)
 
     # 8. speed = forward-difference displacement / 0.1 s, last value repeated.
     ddx, ddy = jnp.diff(px), jnp.diff(py)
