@@ -180,6 +180,24 @@ def _config_diff(saved: Any, current: Any, prefix: str = "") -> list[str]:
     return [] if saved == current else [f"{prefix}: {saved!r} in checkpoint, {current!r} now"]
 
 
+def check_config(path: str | os.PathLike, config: dict[str, Any]) -> dict[str, Any]:
+    """Raises CheckpointError unless checkpoint `path` was written with `config`.
+
+    Returns:
+        The checkpoint's metadata.
+    """
+    path = Path(path)
+    meta = read_metadata(path)
+    diff = _config_diff(meta["config"], config)
+    if diff:
+        raise CheckpointError(
+            f"checkpoint {path / 'meta.json'} was written with a different configuration; "
+            "start a new run directory or restore the old settings. Differences:\n  "
+            + "\n  ".join(diff)
+        )
+    return meta
+
+
 def load_checkpoint(
     path: str | os.PathLike,
     template: PyTree,
@@ -200,15 +218,7 @@ def load_checkpoint(
         CheckpointError: naming the file and what differs.
     """
     path = Path(path)
-    meta = read_metadata(path)
-    if config is not None:
-        diff = _config_diff(meta["config"], config)
-        if diff:
-            raise CheckpointError(
-                f"checkpoint {path / 'meta.json'} was written with a different configuration; "
-                "start a new run directory or restore the old settings. Differences:\n  "
-                + "\n  ".join(diff)
-            )
+    meta = read_metadata(path) if config is None else check_config(path, config)
     expected = _leaf_descriptions(template)
     saved = meta["leaves"]
     if meta["treedef"] != str(jax.tree.structure(template)) or len(saved) != len(expected):

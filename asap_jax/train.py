@@ -22,6 +22,7 @@ import math
 import signal
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -634,7 +635,8 @@ class History:
         records: one dict per completed chunk: `chunk`, `env_steps`, `train/...`, `eval/...`
             (when evaluated) and `time/...` (wall clock; not reproducible). Values are floats or
             None, or per-seed lists for multi-seed runs.
-        compile_time_s: seconds spent compiling the chunk function in this process.
+        compile_time_s: seconds spent compiling the chunk function in this call (0 when an
+            earlier `run` with the same objects had compiled it).
         interrupted: the run stopped early on SIGINT/SIGTERM (after saving a checkpoint).
     """
 
@@ -732,6 +734,67 @@ class _StopRequest:
             signal.signal(sig, handler)
 
 
+class _Programs(NamedTuple):
+    """The jitted functions of one (config, env, agent) combination, reused across runs."""
+
+    trainer: Trainer
+    init_fn: Callable
+    chunk_fn: Callable
+    eval_fn: Callable
+    fold: Callable
+    refs: tuple  # keeps the keyed objects alive, so their ids stay unique while cached
+    compiled: dict
+
+
+# Repeated `run` calls with the same objects (a resumed run, several stages of one experiment
+# script, tests) reuse compiled programs instead of paying XLA compile time again.
+_PROGRAMS: OrderedDict[tuple, _Programs] = OrderedDict()
+_MAX_CACHED_PROGRAMS = 4
+
+
+def _programs(
+    train_config, env, env_params, agent, compact, eval_env, eval_env_params, multi, num_seeds
+) -> _Programs:
+    refs = (env, env_params, agent, compact, eval_env, eval_env_params)
+    cache_key = (
+        dataclasses.replace(train_config, num_chunks=1),
+        multi,
+        num_seeds,
+        *(id(r) for r in refs),
+    )
+    if cache_key in _PROGRAMS:
+        _PROGRAMS.move_to_end(cache_key)
+        return _PROGRAMS[cache_key]
+    trainer = make_train(train_config, env, env_params, agent, compact=compact, num_seeds=num_seeds)
+
+    def eval_one(agent_state, eval_key):
+        params = agent.policy_params(agent_state)
+        return evaluate(
+            eval_env,
+            eval_env_params,
+            lambda obs, k: agent.act(params, obs, k, True),
+            eval_key,
+            train_config.eval_episodes,
+            train_config.eval_max_steps,
+        )
+
+    if multi:
+        init_fn = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
+        chunk_fn = jax.jit(jax.vmap(trainer.chunk), donate_argnums=0)
+        eval_fn = jax.jit(jax.vmap(eval_one))
+        fold = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
+    else:
+        init_fn = jax.jit(trainer.init)
+        chunk_fn = jax.jit(trainer.chunk, donate_argnums=0)
+        eval_fn = jax.jit(eval_one)
+        fold = jax.jit(jax.random.fold_in)
+    programs = _Programs(trainer, init_fn, chunk_fn, eval_fn, fold, refs, {})
+    _PROGRAMS[cache_key] = programs
+    while len(_PROGRAMS) > _MAX_CACHED_PROGRAMS:
+        _PROGRAMS.popitem(last=False)
+    return programs
+
+
 def run(
     train_config: TrainConfig,
     env: Environment,
@@ -777,67 +840,59 @@ def run(
         raise ValueError("run needs exactly one of key= (single seed) or seeds= (multi-seed)")
     multi = seeds is not None
     num_seeds = len(seeds) if multi else 1
-    trainer = make_train(train_config, env, env_params, agent, compact=compact, num_seeds=num_seeds)
     eval_env = env if eval_env is None else eval_env
     eval_env_params = env_params if eval_env_params is None else eval_env_params
-    if multi:
-        keys = jnp.stack([jax.random.key(int(s)) for s in seeds])
-        init_fn = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
-        chunk_fn = jax.jit(jax.vmap(trainer.chunk), donate_argnums=0)
-    else:
-        keys = key
-        init_fn = jax.jit(trainer.init)
-        chunk_fn = jax.jit(trainer.chunk, donate_argnums=0)
-    # Evaluation keys are derived from the run's key and the chunk index, apart from the
-    # training stream, so evaluating never changes training and resumes reproduce it.
-    eval_base = (
-        jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))
-        if multi
-        else (lambda k: jax.random.fold_in(k, 0x5EED))
-    )(keys)
-
-    def eval_one(agent_state, eval_key):
-        params = agent.policy_params(agent_state)
-        return evaluate(
-            eval_env,
-            eval_env_params,
-            lambda obs, k: agent.act(params, obs, k, True),
-            eval_key,
-            train_config.eval_episodes,
-            train_config.eval_max_steps,
-        )
-
-    eval_fn = jax.jit(jax.vmap(eval_one) if multi else eval_one)
-    fold = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)) if multi else jax.random.fold_in)
-
-    state = init_fn(keys, init_state)
     config_dict = run_config_dict(train_config, env, agent, seeds)
-    history = History()
-    start_chunk = 0
     ckpt_dir = None if run_dir is None else Path(run_dir) / "checkpoints"
-    if ckpt_dir is not None:
-        latest = ckpt.latest_checkpoint(ckpt_dir)
-        if latest is not None and not resume:
+    latest = None if ckpt_dir is None else ckpt.latest_checkpoint(ckpt_dir)
+    if latest is not None:
+        # Checked before anything is built or compiled, and nothing is written on failure.
+        if not resume:
             raise FileExistsError(
                 f"{run_dir} already holds checkpoints ({latest.name}); pass resume=True to "
                 "continue that run or choose a new run_dir"
             )
-        if latest is not None:
-            restored, meta = ckpt.load_checkpoint(latest, state, config_dict)
-            state = jax.tree.map(jnp.asarray, restored)
-            start_chunk = int(meta["step"])
-            history.records = meta["extras"].get("history", [])
+        ckpt.check_config(latest, config_dict)
+    programs = _programs(
+        train_config, env, env_params, agent, compact, eval_env, eval_env_params, multi, num_seeds
+    )
+    trainer = programs.trainer
+    keys = jnp.stack([jax.random.key(int(s)) for s in seeds]) if multi else key
+    # Evaluation keys are derived from the run's key and the chunk index, apart from the
+    # training stream, so evaluating never changes training and resumes reproduce it.
+    eval_base = programs.fold(keys, 0x5EED)
 
-    t0 = time.perf_counter()
-    compiled_chunk = chunk_fn.lower(state).compile()
-    history.compile_time_s = time.perf_counter() - t0
+    state = programs.init_fn(keys, init_state)
+    history = History()
+    start_chunk = 0
+    if latest is not None:
+        restored, meta = ckpt.load_checkpoint(latest, state, config_dict)
+        state = jax.tree.map(jnp.asarray, restored)
+        start_chunk = int(meta["step"])
+        history.records = meta["extras"].get("history", [])
+
+    signature = (
+        str(jax.tree.structure(state)),
+        tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(state)),
+    )
+    compiled_chunk = programs.compiled.get(signature)
+    if compiled_chunk is None:
+        t0 = time.perf_counter()
+        compiled_chunk = programs.chunk_fn.lower(state).compile()
+        history.compile_time_s = time.perf_counter() - t0
+        programs.compiled[signature] = compiled_chunk
 
     logger = None
     if run_dir is not None:
         logger = MetricsLogger(run_dir, tensorboard=tensorboard, history=history.records)
     bar = ProgressBar(train_config.num_chunks, start_chunk, enabled=progress)
+    compiled_msg = (
+        f"chunk compiled in {history.compile_time_s:.1f} s"
+        if history.compile_time_s
+        else "compiled chunk reused"
+    )
     bar.print(
-        f"chunk compiled in {history.compile_time_s:.1f} s; {trainer.env_steps_per_chunk:,} "
+        f"{compiled_msg}; {trainer.env_steps_per_chunk:,} "
         f"env steps and {trainer.updates_per_chunk:,} updates per chunk"
         + (f"; resuming after chunk {start_chunk}" if start_chunk else "")
     )
@@ -870,7 +925,7 @@ def run(
                 every = train_config.eval_every_chunks
                 if every and ((c + 1) % every == 0 or c + 1 == train_config.num_chunks):
                     t0 = time.perf_counter()
-                    results = eval_fn(state.agent, fold(eval_base, c + 1))
+                    results = programs.eval_fn(state.agent, programs.fold(eval_base, c + 1))
                     record.update({f"eval/{k}": _to_host(v) for k, v in results.items()})
                     record["time/eval_s"] = time.perf_counter() - t0
                 history.records.append(record)
