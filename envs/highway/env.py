@@ -301,26 +301,28 @@ class HighwayEnv:
         )
         reward = jnp.where(frozen, 0.0, reward)
         terms = {k: jnp.where(frozen, 0.0, v) for k, v in terms.items()}
-        terminated, truncated = self._end_flags(new_state)
+        terminated, truncated = self.end_flags(new_state)
         info = {
             "reward_terms": terms,
             "metrics": self.metrics(new_state),
             "crashed": new_state.crashed,
             "out_of_road": new_state.out_of_road,
             "arrived": new_state.arrived,
-            "timeout": self._timed_out(new_state),
+            "timeout": self.timed_out(new_state),
         }
         return new_state, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ episode bookkeeping
 
-    def _timed_out(self, state: EnvState) -> jax.Array:
+    def timed_out(self, state: EnvState) -> jax.Array:
+        """Whether the episode hit its time limit without another ending, ()."""
         terminal = state.crashed | state.out_of_road | state.arrived
         return (state.step >= state.time_limit) & ~terminal
 
-    def _end_flags(self, state: EnvState) -> tuple[jax.Array, jax.Array]:
+    def end_flags(self, state: EnvState) -> tuple[jax.Array, jax.Array]:
+        """``(terminated, truncated)`` of ``state`` (the time limit truncates unless configured)."""
         terminal = state.crashed | state.out_of_road | state.arrived
-        timed_out = self._timed_out(state)
+        timed_out = self.timed_out(state)
         if self.config.timeout_is_terminal:
             return terminal | timed_out, jnp.zeros((), bool)
         return terminal, timed_out
@@ -344,7 +346,7 @@ class HighwayEnv:
             "road_completion": completion.astype(f32),
             "collision": (state.crashed | state.out_of_road).astype(f32),
             "passed_cars": state.passed_count.astype(f32),
-            "timeout": self._timed_out(state).astype(f32),
+            "timeout": self.timed_out(state).astype(f32),
             "mean_speed": (state.speed_sum / jnp.maximum(state.step, 1)).astype(f32),
         }
 

@@ -1,0 +1,215 @@
+"""The skill-space environment: one action = one motion skill = T simulation steps (a semi-MDP).
+
+``SkillEnv`` wraps a control-space environment with the ``envs`` functional API and a
+``transition(key, state, move_ego, params)`` building block (``envs.HighwayEnv``). Each ``step``
+turns an action in [-1, 1]^k into a skill, executes it over T simulation steps inside one
+``lax.scan`` and computes the observation once, at the end:
+
+    ``"paper"``      θ = (y_e, φ_e, v_e, a_e), ``asap_jax.skills.generate`` from the current speed
+                     and acceleration; the ego follows the skill's T positions (the original's
+                     teleport execution: heading from the displacement, speed = displacement/dt).
+    ``"reference"``  the released code's 3-parameter generator (``asap_jax.skills.reference``)
+                     with a0 = 0, executed the same way.
+    ``"constant"``   Constant-SAC's action space: one ``[steer, accel]`` control held for T steps
+                     through the kinematic bicycle.
+
+The reward is the sum of the T per-step rewards. When the episode ends inside a skill the
+inner environment freezes (a step on a finished episode adds nothing), so later steps of the
+skill add no reward. ``info["trajectory"]`` holds the planned world positions (T, 2) and
+``info["executed"]`` the ego positions actually reached, for drawing.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+
+from asap_jax import skills
+from asap_jax.skills import reference as reference_skills
+from envs import ego as ego_lib
+
+SkillKind = Literal["paper", "reference", "constant"]
+SKILL_KINDS = ("paper", "reference", "constant")
+
+
+class SkillEnv:
+    """Motion-skill actions over a control-space environment.
+
+    Args:
+        env: the control-space environment (``envs.HighwayEnv`` or a wrapper exposing its
+            ``transition``, ``reset_state``, ``observe`` and ``config``).
+        skill: ``"paper"``, ``"reference"`` or ``"constant"``.
+        horizon: T, simulation steps per skill (the paper's ablation uses 1, 5, 10 and 20).
+        space: the paper skill space; defaults to ``SkillSpace(horizon=horizon, dt=env dt)``.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        skill: SkillKind = "paper",
+        horizon: int = 10,
+        space: skills.SkillSpace | None = None,
+    ):
+        if skill not in SKILL_KINDS:
+            raise ValueError(f"skill must be one of {SKILL_KINDS}, got {skill!r}.")
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(
+                f"horizon must be an int number of simulation steps >= 1, got {horizon!r}."
+            )
+        if skill == "reference" and horizon > 29:
+            raise ValueError(
+                "the reference generator's 30-m path supports horizons up to 29 steps "
+                f"(1 m per step at most); got {horizon}."
+            )
+        self.env = env
+        self.skill = skill
+        self.horizon = horizon
+        if space is None:
+            space = skills.SkillSpace(horizon=horizon, dt=env.config.dt)
+        elif space.horizon != horizon or space.dt != env.config.dt:
+            raise ValueError(
+                f"space.horizon ({space.horizon}) and space.dt ({space.dt}) must equal the "
+                f"skill horizon ({horizon}) and the environment's dt ({env.config.dt})."
+            )
+        self.space = space
+
+    # ------------------------------------------------------------------ contract
+
+    @property
+    def config(self):
+        """The wrapped environment's static config."""
+        return self.env.config
+
+    @property
+    def action_size(self) -> int:
+        """4 for paper skills, 3 for reference skills, 2 for constant controls."""
+        return {"paper": 4, "reference": 3, "constant": 2}[self.skill]
+
+    @property
+    def observation_shape(self):
+        """Shape of one observation (as the wrapped environment)."""
+        return self.env.observation_shape
+
+    @property
+    def observation_dtype(self):
+        """dtype of one observation (as the wrapped environment)."""
+        return self.env.observation_dtype
+
+    def default_params(self):
+        """The wrapped environment's default parameters."""
+        return self.env.default_params()
+
+    def reset_state(self, key: jax.Array, params: Any) -> Any:
+        """A new episode's state, without the observation."""
+        return self.env.reset_state(key, params)
+
+    def reset(self, key: jax.Array, params: Any) -> tuple[Any, Any]:
+        """Start an episode. Returns ``(obs, state)``; the state is the scene's own state."""
+        return self.env.reset(key, params)
+
+    def observe(self, state: Any, params: Any) -> Any:
+        """The observation of ``state`` (computed once per skill)."""
+        return self.env.observe(state, params)
+
+    # ------------------------------------------------------------------ skills
+
+    def plan(self, state: Any, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The skill an action stands for, from the current ego state.
+
+        Args:
+            state: the scene state (its ``ego`` is the skill's start state).
+            action: (k,) action in [-1, 1]^k (sanitised: clipped, non-finite values → 0/±1).
+
+        Returns:
+            ``(positions, theta)``: (T, 2) world positions the ego will follow (for
+            ``"constant"``, an open-loop bicycle prediction) and the physical skill parameters
+            (paper: (4,) [m, rad, m/s, m/s²]; reference: (3,) [m, deg, m/s]; constant: the
+            (2,) control).
+        """
+        action = ego_lib.sanitize_action(action)
+        ego = state.ego
+        origin = jnp.stack([ego.x, ego.y])
+        if self.skill == "paper":
+            theta = skills.to_physical(self.space, action)
+            local = skills.generate(self.space, theta, ego.speed, ego.accel)
+            return skills.to_world(local, origin, ego.heading)[:, :2], theta
+        if self.skill == "reference":
+            theta = reference_skills.action_to_params(action)
+            local = reference_skills.generate(theta[0], theta[1], ego.speed, theta[2], self.horizon)
+            c, s = jnp.cos(ego.heading), jnp.sin(ego.heading)
+            xy = local[1:, :2]
+            world = origin + jnp.stack(
+                [c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], -1
+            )
+            return world, theta
+
+        def predict(e, _):
+            e = ego_lib.bicycle_step(self.config, e, action)
+            return e, jnp.stack([e.x, e.y])
+
+        _, world = jax.lax.scan(predict, ego, None, length=self.horizon)
+        return world, action
+
+    def step(
+        self, key: jax.Array, state: Any, action: jax.Array, params: Any
+    ) -> tuple[Any, Any, jax.Array, jax.Array, jax.Array, dict]:
+        """Execute one skill (T simulation steps) and observe once.
+
+        Returns:
+            ``(obs, state, reward, terminated, truncated, info)``: the reward is the sum over the
+            skill's steps; ``info`` holds the summed ``"reward_terms"``, the final ``"metrics"``
+            and event flags, ``"trajectory"`` (T, 2) planned positions, ``"executed"`` (T, 2)
+            ego positions, ``"theta"`` and ``"sim_steps"`` (steps executed before the episode
+            ended, ≤ T).
+        """
+        action = jnp.asarray(action)
+        if action.shape != (self.action_size,):
+            raise ValueError(
+                f"SkillEnv({self.skill!r}).step expects one action of shape ({self.action_size},) "
+                f"in [-1, 1]; got shape {action.shape}. Batch with jax.vmap."
+            )
+        positions, theta = self.plan(state, action)
+        control = ego_lib.sanitize_action(action)
+
+        def body(carry, inputs):
+            st, total = carry
+            k, position = inputs
+            if self.skill == "constant":
+                move = lambda e: ego_lib.bicycle_step(self.config, e, control)
+            else:
+                move = lambda e: ego_lib.follow_pose(self.config, e, position)
+            was_done = st.done
+            st, reward, _, _, info = self.env.transition(k, st, move, params)
+            out = (info["reward_terms"], jnp.stack([st.ego.x, st.ego.y]), ~was_done)
+            return (st, total + reward), out
+
+        keys = jax.random.split(key, self.horizon)
+        (state, reward), (terms, executed, active) = jax.lax.scan(
+            body, (state, jnp.zeros((), jnp.float32)), (keys, positions)
+        )
+        terminated, truncated = self.env.end_flags(state)
+        info = {
+            "reward_terms": {k: v.sum() for k, v in terms.items()},
+            "metrics": self.env.metrics(state),
+            "crashed": state.crashed,
+            "out_of_road": state.out_of_road,
+            "arrived": state.arrived,
+            "timeout": self.env.timed_out(state),
+            "trajectory": positions,
+            "executed": executed,
+            "theta": theta,
+            "sim_steps": jnp.sum(active).astype(jnp.int32),
+        }
+        return self.observe(state, params), state, reward, terminated, truncated, info
+
+
+def make_skill_env(
+    skill: SkillKind = "paper", horizon: int = 10, **overrides: Any
+) -> tuple[SkillEnv, Any]:
+    """``envs.make("highway", **overrides)`` in a ``SkillEnv``. Returns ``(env, params)``."""
+    import envs
+
+    env, params = envs.make("highway", **overrides)
+    return SkillEnv(env, skill=skill, horizon=horizon), params

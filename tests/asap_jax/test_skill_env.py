@@ -1,0 +1,110 @@
+"""The skill-space environment: execution, reward sums, early termination, horizons."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from asap_jax.skill_env import SkillEnv
+
+SMALL = dict(num_blocks=1, max_vehicles=40)
+
+
+@pytest.fixture(scope="module")
+def base():
+    return envs.make("highway", **SMALL)
+
+
+@pytest.mark.parametrize("skill", ["paper", "reference"])
+def test_skill_reward_is_the_sum_of_its_simulation_steps(skill):
+    env, params = envs.make("highway", num_blocks=1, max_vehicles=40, traffic_density=0.05)
+    senv = SkillEnv(env, skill=skill, horizon=10)
+    _, state = senv.reset(jax.random.PRNGKey(0), params)
+    action = jnp.zeros(senv.action_size).at[-1 if skill == "reference" else 2].set(0.8)
+    step = jax.jit(senv.step)
+    step_to = jax.jit(env.step_to)
+    for i in range(3):
+        positions, _ = senv.plan(state, action)
+        manual, st = 0.0, state
+        for pos in positions:
+            _, st, r, *_ = step_to(jax.random.PRNGKey(0), st, pos, params)
+            manual += float(r)
+        _, state, reward, *_, info = step(jax.random.PRNGKey(i), state, action, params)
+        assert float(reward) == pytest.approx(manual, abs=1e-5)
+        np.testing.assert_allclose(state.ego.x, st.ego.x, rtol=1e-6)
+        np.testing.assert_allclose(info["executed"], positions, atol=1e-4)
+        assert int(state.step) == 10 * (i + 1)
+
+
+def test_episode_ending_inside_a_skill_freezes_the_rest(base):
+    env, params = base
+    senv = SkillEnv(env, skill="constant", horizon=20)
+    _, state = senv.reset(jax.random.PRNGKey(0), params)
+    step = jax.jit(senv.step)
+    hard_left = jnp.array([1.0, 1.0])
+    for i in range(10):
+        _, state, reward, term, trunc, info = step(jax.random.PRNGKey(i), state, hard_left, params)
+        if bool(term):
+            break
+    assert bool(term) and bool(info["out_of_road"])
+    assert int(info["sim_steps"]) < 20
+    # The executed positions stop changing after the episode ended.
+    ex = np.asarray(info["executed"])
+    last = int(info["sim_steps"]) - 1
+    np.testing.assert_allclose(ex[last:], np.repeat(ex[last : last + 1], 20 - last, 0))
+    np.testing.assert_allclose(float(sum(info["reward_terms"].values())), float(reward), atol=1e-5)
+
+
+@pytest.mark.parametrize("horizon", [1, 5, 20])
+def test_horizons_execute_that_many_simulation_steps(base, horizon):
+    env, params = base
+    senv = SkillEnv(env, skill="paper", horizon=horizon)
+    obs, state = senv.reset(jax.random.PRNGKey(1), params)
+    obs2, state, *_, info = jax.jit(senv.step)(
+        jax.random.PRNGKey(0), state, jnp.array([0.0, 0.0, 0.2, 0.0]), params
+    )
+    assert int(state.step) == horizon
+    assert info["trajectory"].shape == (horizon, 2)
+    assert obs2.shape == obs.shape
+
+
+def test_paper_skill_reaches_the_requested_speed(base):
+    env, params = base
+    senv = SkillEnv(env, skill="paper", horizon=10)
+    _, state = senv.reset(jax.random.PRNGKey(2), params)
+    # v_e = 5 m/s (unit 0 maps to the middle of [0, 10]) from rest, end acceleration 0.
+    _, state, *_ = jax.jit(senv.step)(
+        jax.random.PRNGKey(0), state, jnp.array([0.0, 0.0, 0.0, 0.0]), params
+    )
+    assert float(state.ego.speed) == pytest.approx(5.0, abs=0.3)
+    assert float(state.ego.y) == pytest.approx(
+        float(env.reset_state(jax.random.PRNGKey(2), params).ego.y), abs=1e-3
+    )
+
+
+def test_batched_skill_env_matches_unbatched(base):
+    env, params = base
+    senv = SkillEnv(env, skill="paper", horizon=5)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    actions = jnp.array([[0.3, -0.2, 0.5, 0.0], [-0.5, 0.1, 0.9, 0.5]])
+    vm = envs.VmapWrapper(senv)
+    _, states = vm.reset(keys, params)
+    out = jax.jit(vm.step)(keys, states, actions, params)
+    for i in range(2):
+        _, st = senv.reset(keys[i], params)
+        single = senv.step(keys[i], st, actions[i], params)
+        np.testing.assert_allclose(single[0], out[0][i], rtol=1e-5, atol=1e-5)
+        assert float(single[2]) == pytest.approx(float(out[2][i]), abs=1e-5)
+
+
+def test_bad_skill_env_arguments_are_rejected(base):
+    env, params = base
+    with pytest.raises(ValueError, match="skill must be one of"):
+        SkillEnv(env, skill="spline")
+    with pytest.raises(ValueError, match="horizon"):
+        SkillEnv(env, horizon=0)
+    senv = SkillEnv(env, skill="paper")
+    _, state = senv.reset(jax.random.PRNGKey(0), params)
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        senv.step(jax.random.PRNGKey(0), state, jnp.zeros(3), params)
