@@ -70,6 +70,11 @@ def test_spaces_follow_the_wrapped_env():
     bev_env, params = envs.make("highway", observation="bev", bev={"size_px": 32})
     space = FunctionalGymEnv(bev_env, params).observation_space
     assert space == gymnasium.spaces.Box(0, 255, (32, 32, 5), np.uint8)
+    both_env, params = envs.make("highway", observation="both", bev={"size_px": 32})
+    space = FunctionalGymEnv(both_env, params).observation_space
+    assert isinstance(space, gymnasium.spaces.Dict)
+    assert space["bev"] == gymnasium.spaces.Box(0, 255, (32, 32, 5), np.uint8)
+    assert space["vector"].shape == (both_env.vector_size,) and space["vector"].dtype == np.float32
 
 
 def test_toy_env_passes_check_env_and_traces_reset_and_step_once():
@@ -148,7 +153,7 @@ def test_register_env_is_generic_and_passes_kwargs_to_the_factory():
 
 def test_scene_lookup_finds_a_nested_env_state():
     env, params = envs.make("highway", observation="vector")
-    _, state = env.reset(jax.random.PRNGKey(0), params)
+    state = jax.jit(env.reset_state)(jax.random.PRNGKey(0), params)
     assert gym_adapter._scene_of(state) is state
     wrapped = WrappingState(inner=state, skill_step=jnp.int32(0))
     assert gym_adapter._scene_of(wrapped) is state
