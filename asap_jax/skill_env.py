@@ -16,7 +16,8 @@ turns an action in [-1, 1]^k into a skill, executes it over T simulation steps i
 The reward is the sum of the T per-step rewards. When the episode ends inside a skill the
 inner environment freezes (a step on a finished episode adds nothing), so later steps of the
 skill add no reward. ``info["trajectory"]`` holds the planned world positions (T, 2) and
-``info["executed"]`` the ego positions actually reached, for drawing.
+``info["executed"]`` the ego states actually reached (T, 5) [x, y, heading, speed, accel], for
+drawing and for recording demonstrations.
 """
 
 from __future__ import annotations
@@ -160,9 +161,9 @@ class SkillEnv:
         Returns:
             ``(obs, state, reward, terminated, truncated, info)``: the reward is the sum over the
             skill's steps; ``info`` holds the summed ``"reward_terms"``, the final ``"metrics"``
-            and event flags, ``"trajectory"`` (T, 2) planned positions, ``"executed"`` (T, 2)
-            ego positions, ``"theta"`` and ``"sim_steps"`` (steps executed before the episode
-            ended, ≤ T).
+            and event flags, ``"trajectory"`` (T, 2) planned positions, ``"executed"`` (T, 5)
+            ego states [x, y, heading, speed, accel], ``"theta"`` and ``"sim_steps"`` (steps
+            executed before the episode ended, ≤ T).
         """
         action = jnp.asarray(action)
         if action.shape != (self.action_size,):
@@ -182,7 +183,11 @@ class SkillEnv:
                 move = lambda e: ego_lib.follow_pose(self.config, e, position)
             was_done = st.done
             st, reward, _, _, info = self.env.transition(k, st, move, params)
-            out = (info["reward_terms"], jnp.stack([st.ego.x, st.ego.y]), ~was_done)
+            out = (
+                info["reward_terms"],
+                jnp.stack([st.ego.x, st.ego.y, st.ego.heading, st.ego.speed, st.ego.accel]),
+                ~was_done,
+            )
             return (st, total + reward), out
 
         keys = jax.random.split(key, self.horizon)

@@ -33,7 +33,7 @@ def test_skill_reward_is_the_sum_of_its_simulation_steps(skill):
         _, state, reward, *_, info = step(jax.random.PRNGKey(i), state, action, params)
         assert float(reward) == pytest.approx(manual, abs=1e-5)
         np.testing.assert_allclose(state.ego.x, st.ego.x, rtol=1e-6)
-        np.testing.assert_allclose(info["executed"], positions, atol=1e-4)
+        np.testing.assert_allclose(info["executed"][:, :2], positions, atol=1e-4)
         assert int(state.step) == 10 * (i + 1)
 
 
@@ -50,7 +50,7 @@ def test_episode_ending_inside_a_skill_freezes_the_rest(base):
     assert bool(term) and bool(info["out_of_road"])
     assert int(info["sim_steps"]) < 20
     # The executed positions stop changing after the episode ended.
-    ex = np.asarray(info["executed"])
+    ex = np.asarray(info["executed"])[:, :2]
     last = int(info["sim_steps"]) - 1
     np.testing.assert_allclose(ex[last:], np.repeat(ex[last : last + 1], 20 - last, 0))
     np.testing.assert_allclose(float(sum(info["reward_terms"].values())), float(reward), atol=1e-5)

@@ -1,0 +1,378 @@
+"""Expert demonstrations: collection, files, and their cut into skill segments.
+
+A ``Demonstrations`` set holds, per episode, the ego's world states at every 0.1-s simulation
+step, the controls that produced them (NaN where the expert moved the ego by skills) and the
+scene state at every skill boundary (every ``horizon`` steps). Observations are not stored: they
+are rendered from the scenes when a dataset is built, so one file serves any observation mode
+and stays small (a scene is ~6 KB; a 200 × 200 × 5 BEV is 200 KB).
+
+Files are ``.npz`` archives written atomically (temp file + rename) with a format version and
+JSON metadata; ``load`` validates shapes, dtypes, version and consistency and says what is wrong.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asap_jax.experts import RuleExpertConfig, expert_action
+from envs.ego import bicycle_step
+from envs.highway.state import EnvState
+
+FORMAT_VERSION = 1
+STATE_COLUMNS = ("x", "y", "heading", "speed", "accel")  # world frame, m, rad, m/s, m/s²
+
+
+class DemoFileError(ValueError):
+    """A demonstration file is missing, corrupt, of another format version or inconsistent."""
+
+
+@dataclasses.dataclass
+class Demonstrations:
+    """Expert demonstrations (host NumPy arrays).
+
+    Attributes:
+        states: (E, S, 5) float32 ego world states [x, y, heading, speed, accel] at steps
+            0..S-1 (step 0 is the reset state); rows past ``lengths`` are padding.
+        controls: (E, S - 1, 2) float32 [steer, accel] applied before step k + 1 (NaN when the
+            expert drove by skills).
+        lengths: (E,) int32 valid states per episode (the reset state included).
+        success: (E,) bool, the episode reached the destination without a collision.
+        scenes: ``EnvState`` with leaves of shape (E, K, ...): the scene at steps 0, h, 2h, ...
+            (h = ``horizon``), K = ceil((S - 1) / h).
+        horizon: steps between stored scenes (the skill length of the segments).
+        metadata: free-form JSON-able description (expert, env config, seed, ...).
+    """
+
+    states: np.ndarray
+    controls: np.ndarray
+    lengths: np.ndarray
+    success: np.ndarray
+    scenes: Any
+    horizon: int
+    metadata: dict[str, Any]
+
+    @property
+    def num_episodes(self) -> int:
+        """Number of episodes E."""
+        return int(self.states.shape[0])
+
+    def num_segments(self) -> int:
+        """Number of complete ``horizon``-step segments over all episodes."""
+        return int(np.sum((self.lengths - 1) // self.horizon))
+
+    def select(self, mask: np.ndarray) -> Demonstrations:
+        """The episodes where ``mask`` (E,) is true."""
+        mask = np.asarray(mask, bool)
+        return dataclasses.replace(
+            self,
+            states=self.states[mask],
+            controls=self.controls[mask],
+            lengths=self.lengths[mask],
+            success=self.success[mask],
+            scenes=jax.tree_util.tree_map(lambda x: np.asarray(x)[mask], self.scenes),
+        )
+
+
+# ---------------------------------------------------------------------------------- collection
+
+
+def _ego_row(state: EnvState) -> jax.Array:
+    e = state.ego
+    return jnp.stack([e.x, e.y, e.heading, e.speed, e.accel])
+
+
+def _finish(states, controls, active, success, scenes, horizon, metadata) -> Demonstrations:
+    """Device outputs of a collection scan (time-major per episode) to ``Demonstrations``."""
+    states, controls, active, success, scenes = jax.device_get(
+        (states, controls, active, success, scenes)
+    )
+    lengths = 1 + np.sum(active, axis=1).astype(np.int32)
+    return Demonstrations(
+        states=np.asarray(states, np.float32),
+        controls=np.asarray(controls, np.float32),
+        lengths=lengths,
+        success=np.asarray(success, bool),
+        scenes=scenes,
+        horizon=int(horizon),
+        metadata=metadata,
+    )
+
+
+def collect_rule_expert(
+    env: Any,
+    params: Any,
+    key: jax.Array,
+    *,
+    num_episodes: int,
+    horizon: int,
+    max_steps: int,
+    expert: RuleExpertConfig | None = None,
+) -> Demonstrations:
+    """Roll out the rule-based expert in control space (vmapped episodes, one jitted scan).
+
+    Args:
+        env: the control-space highway environment (``envs.HighwayEnv``).
+        params: environment parameters.
+        key: PRNG key (episodes and perturbations).
+        num_episodes: episodes to run in parallel.
+        horizon: steps between stored scenes (the skill length used later).
+        max_steps: step budget per episode (rounded up to a multiple of ``horizon``); episodes
+            that have not ended by then are kept as they are (``success`` false).
+        expert: expert settings (including the action perturbation); default settings if None.
+
+    Returns:
+        ``Demonstrations`` with real controls.
+    """
+    expert = RuleExpertConfig() if expert is None else expert
+    num_blocks = -(-max_steps // horizon)
+    cfg = env.config
+
+    def episode(k):
+        reset_key, run_key = jax.random.split(k)
+        state = env.reset_state(reset_key, params)
+
+        def block(carry, bk):
+            state, target = carry
+
+            def sim(carry, sk):
+                state, target = carry
+                act_key, step_key = jax.random.split(sk)
+                action, target = expert_action(cfg, expert, state, target, act_key)
+                was_done = state.done
+                state, *_ = env.transition(
+                    step_key, state, lambda e: bicycle_step(cfg, e, action), params
+                )
+                return (state, target), (_ego_row(state), action, ~was_done)
+
+            scene = state
+            carry, out = jax.lax.scan(sim, (state, target), jax.random.split(bk, horizon))
+            return carry, (scene, *out)
+
+        init = (state, jnp.asarray(-1, jnp.int32))
+        (final, _), (scenes, rows, actions, active) = jax.lax.scan(
+            block, init, jax.random.split(run_key, num_blocks)
+        )
+        rows = jnp.concatenate([_ego_row(state)[None], rows.reshape(-1, 5)])
+        success = final.arrived & ~final.crashed & ~final.out_of_road
+        return rows, actions.reshape(-1, 2), active.reshape(-1), success, scenes
+
+    states, controls, active, success, scenes = jax.jit(jax.vmap(episode))(
+        jax.random.split(key, num_episodes)
+    )
+    controls = jnp.where(active[..., None], controls, jnp.nan)
+    meta = {
+        "expert": "rule",
+        "expert_config": dataclasses.asdict(expert),
+        "max_steps": int(num_blocks * horizon),
+    }
+    return _finish(states, controls, active, success, scenes, horizon, meta)
+
+
+def collect_skill_agent(
+    skill_env: Any,
+    params: Any,
+    key: jax.Array,
+    policy_fn: Any,
+    *,
+    num_episodes: int,
+    max_decisions: int,
+) -> Demonstrations:
+    """Roll out a skill-space policy (e.g. a trained No-Prior agent, the paper's RL expert).
+
+    Args:
+        skill_env: ``asap_jax.skill_env.SkillEnv``.
+        params: environment parameters.
+        key: PRNG key.
+        policy_fn: ``(obs (B, ...), key) -> actions (B, k)``; deterministic for the paper's
+            expert (tanh of the mean).
+        num_episodes: parallel episodes.
+        max_decisions: skill budget per episode.
+
+    Returns:
+        ``Demonstrations`` with NaN controls (the ego follows skills, not controls).
+    """
+    horizon = skill_env.horizon
+
+    def run(k):
+        reset_key, run_key = jax.random.split(k)
+        states0 = jax.vmap(skill_env.reset_state, in_axes=(0, None))(
+            jax.random.split(reset_key, num_episodes), params
+        )
+
+        obs0 = jax.vmap(skill_env.observe, in_axes=(0, None))(states0, params)
+
+        def body(carry, sk):
+            state, obs = carry
+            act_key, step_key = jax.random.split(sk)
+            actions = policy_fn(obs, act_key)
+            was_done = state.done
+            obs, nxt, *_, info = jax.vmap(skill_env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(step_key, num_episodes), state, actions, params
+            )
+            steps = jnp.arange(horizon)[None, :] < info["sim_steps"][:, None]
+            return (nxt, obs), (state, info["executed"], ~was_done[:, None] & steps)
+
+        (final, _), (scenes, rows, active) = jax.lax.scan(
+            body, (states0, obs0), jax.random.split(run_key, max_decisions)
+        )
+        # Time-major (D, E, ...) to episode-major (E, D, ...).
+        scenes = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), scenes)
+        rows = jnp.swapaxes(rows, 0, 1).reshape(num_episodes, -1, 5)
+        active = jnp.swapaxes(active, 0, 1).reshape(num_episodes, -1)
+        rows = jnp.concatenate([jax.vmap(_ego_row)(states0)[:, None], rows], axis=1)
+        success = final.arrived & ~final.crashed & ~final.out_of_road
+        return rows, active, success, scenes
+
+    states, active, success, scenes = jax.jit(run)(key)
+    controls = jnp.full((*active.shape, 2), jnp.nan, jnp.float32)
+    meta = {"expert": "skill_agent", "max_decisions": int(max_decisions)}
+    return _finish(states, controls, active, success, scenes, horizon, meta)
+
+
+# ------------------------------------------------------------------------------------- files
+
+
+def _flatten_scenes(scenes: Any) -> dict[str, np.ndarray]:
+    leaves, _ = jax.tree_util.tree_flatten_with_path(scenes)
+    return {"scene/" + jax.tree_util.keystr(path): np.asarray(x) for path, x in leaves}
+
+
+def save(demos: Demonstrations, path: str | os.PathLike) -> Path:
+    """Write ``demos`` to ``path`` (``.npz``) atomically; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(
+        demos.metadata,
+        format_version=FORMAT_VERSION,
+        horizon=demos.horizon,
+        state_columns=list(STATE_COLUMNS),
+        saved_unix_time=time.time(),
+    )
+    arrays = {
+        "states": demos.states,
+        "controls": demos.controls,
+        "lengths": demos.lengths,
+        "success": demos.success,
+        "metadata": np.asarray(json.dumps(meta, default=str)),
+        **_flatten_scenes(demos.scenes),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load(path: str | os.PathLike, scene_template: Any) -> Demonstrations:
+    """Read and validate a demonstration file written by ``save``.
+
+    Args:
+        path: the ``.npz`` file.
+        scene_template: one scene state (e.g. ``env.reset_state(key, params)``) giving the
+            expected structure and per-scene shapes of the stored scenes.
+
+    Raises:
+        DemoFileError: missing or unreadable file, wrong format version, missing arrays, or
+            shapes that do not fit together or do not fit the environment.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DemoFileError(f"demonstration file {path} does not exist.")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+    except Exception as err:  # zipfile, OSError, ValueError: all mean "not a readable npz"
+        raise DemoFileError(f"{path} is not a readable demonstration file ({err}).") from err
+    for name in ("states", "controls", "lengths", "success", "metadata"):
+        if name not in data:
+            raise DemoFileError(f"{path} lacks the array {name!r}; is it a demonstration file?")
+    try:
+        meta = json.loads(str(data["metadata"]))
+    except json.JSONDecodeError as err:
+        raise DemoFileError(f"{path} has unreadable metadata ({err}).") from err
+    version = meta.get("format_version")
+    if version != FORMAT_VERSION:
+        raise DemoFileError(
+            f"{path} has format version {version!r}; this asap-jax reads version "
+            f"{FORMAT_VERSION}. Collect the demonstrations again."
+        )
+    states, controls = data["states"], data["controls"]
+    lengths, success = data["lengths"], data["success"]
+    if states.ndim != 3 or states.shape[-1] != len(STATE_COLUMNS):
+        raise DemoFileError(f"{path}: states must be (E, S, 5), got {states.shape}.")
+    e, s = states.shape[:2]
+    if controls.shape != (e, s - 1, 2):
+        raise DemoFileError(f"{path}: controls must be {(e, s - 1, 2)}, got {controls.shape}.")
+    if lengths.shape != (e,) or success.shape != (e,):
+        raise DemoFileError(f"{path}: lengths and success must be ({e},).")
+    if np.any(lengths < 1) or np.any(lengths > s):
+        raise DemoFileError(f"{path}: lengths must lie in [1, {s}].")
+    if not np.all(np.isfinite(states[np.arange(s)[None, :] < lengths[:, None]])):
+        raise DemoFileError(f"{path}: states hold non-finite values inside the episodes.")
+    horizon = int(meta.get("horizon", 0))
+    if horizon < 1:
+        raise DemoFileError(f"{path}: metadata has no valid horizon ({meta.get('horizon')!r}).")
+    num_scenes = -(-(s - 1) // horizon)
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(scene_template)
+    restored = []
+    for key_path, leaf in leaves:
+        name = "scene/" + jax.tree_util.keystr(key_path)
+        if name not in data:
+            raise DemoFileError(
+                f"{path} lacks the scene array {name!r}: it was written for another "
+                "environment version."
+            )
+        want = (e, num_scenes, *np.shape(leaf))
+        if data[name].shape != want:
+            raise DemoFileError(
+                f"{path}: scene array {name!r} has shape {data[name].shape}, the environment "
+                f"needs {want} (different lane count, vehicle slots or history length?)."
+            )
+        restored.append(data[name].astype(np.asarray(leaf).dtype))
+    scenes = jax.tree_util.tree_unflatten(treedef, restored)
+    for k in ("format_version", "saved_unix_time"):
+        meta.pop(k, None)
+    return Demonstrations(
+        states=states.astype(np.float32),
+        controls=controls.astype(np.float32),
+        lengths=lengths.astype(np.int32),
+        success=success.astype(bool),
+        scenes=scenes,
+        horizon=horizon,
+        metadata=meta,
+    )
+
+
+# ---------------------------------------------------------------------------------- segments
+
+
+def segments(demos: Demonstrations) -> dict[str, np.ndarray]:
+    """Cut every episode into consecutive ``horizon``-step segments.
+
+    Returns:
+        A dict of host arrays over the M segments: ``episode`` (M,), ``index`` (M,) segment
+        number in its episode (its scene is ``scenes[episode, index]``), ``world`` (M, T + 1, 5)
+        world states from the segment's start state on.
+    """
+    h = demos.horizon
+    episode, index = [], []
+    for ep, length in enumerate(demos.lengths):
+        n = (int(length) - 1) // h
+        episode.extend([ep] * n)
+        index.extend(range(n))
+    episode = np.asarray(episode, np.int32)
+    index = np.asarray(index, np.int32)
+    steps = index[:, None] * h + np.arange(h + 1)[None, :]
+    world = demos.states[episode[:, None], steps]
+    return {"episode": episode, "index": index, "world": world}
