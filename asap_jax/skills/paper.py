@@ -56,12 +56,6 @@ def _cumsum(values: jax.Array) -> jax.Array:
     return jnp.sum(values[:, None] * jnp.asarray(np.triu(np.ones((n, n))), values.dtype), axis=0)
 
 
-def _take(table: jax.Array, index: jax.Array) -> jax.Array:
-    """table[index] for a short 1-D table, as a one-hot contraction (no gather under vmap)."""
-    one_hot = index[:, None] == jnp.arange(table.shape[0])[None, :]
-    return jnp.sum(jnp.where(one_hot, table[None, :], 0.0), axis=1)
-
-
 def _check_range(name: str, value: tuple[float, float]) -> None:
     if len(value) != 2:
         raise ValueError(f"SkillSpace.{name} must be a (low, high) pair, got {value!r}.")
@@ -99,7 +93,7 @@ class SkillSpace:
     accel_range_mps2: tuple[float, float] = (-2.0, 2.0)
     max_speed_mps: float = 10.0
     min_path_length_m: float = 1.0
-    num_path_samples: int = 32
+    num_path_samples: int = 16
     num_speed_substeps: int = 2
 
     def __post_init__(self) -> None:
@@ -307,9 +301,9 @@ def generate(space: SkillSpace, theta: ArrayLike, v0: ArrayLike, a0: ArrayLike) 
     # 4. invert the arc length: pick the interval, interpolate, then one Newton step on the
     # exact arc length inside the interval (quadratic convergence keeps it at ~1e-7 m).
     idx = jnp.sum(arc[None, 1:-1] < distance[:, None], axis=1)  # (T,) in [0, n - 1]
-    arc_lo = _take(arc[:-1], idx)
-    frac = jnp.clip((distance - arc_lo) / _take(seg_len, idx), 0.0, 1.0)
-    x_lo = _take(x_nodes[:-1], idx)
+    arc_lo = arc[idx]
+    frac = jnp.clip((distance - arc_lo) / seg_len[idx], 0.0, 1.0)
+    x_lo = x_nodes[idx]
     x_guess = x_lo + frac * step
     partial_x = x_lo[:, None] + (x_guess - x_lo)[:, None] * jnp.asarray(_GL_NODES, dtype)[None, :]
     partial = (x_guess - x_lo) * (

@@ -85,7 +85,7 @@ class RecoveryConfig:
     adam_steps: int = 0
     adam_learning_rate: float = 0.05
     num_refine: int = 2
-    lm_steps: int = 8
+    lm_steps: int = 6
     lm_damping: float = 1e-3
     heading_weight_m_per_rad: float = 1.0
     speed_weight_s: float = 0.1

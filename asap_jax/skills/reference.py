@@ -55,18 +55,12 @@ def _interp(x: jax.Array, xp: jax.Array, fp: jax.Array) -> jax.Array:
     """np.interp(x, xp, fp) for increasing xp, by comparing against every knot.
 
     Equal to np.interp inside [xp[0], xp[-1]] (including x == xp[j]) and clamped outside. The
-    all-pairs comparison plus one-hot contraction avoids the while-loop of a binary search,
-    which is slow to compile and to run under vmap.
+    all-pairs comparison avoids the while-loop of a binary search, which is slow to compile and
+    to run under vmap; the bracketing values are then plain gathers.
     """
     n = xp.shape[0]
     j = jnp.clip(jnp.sum(xp[None, :] <= x[:, None], axis=1) - 1, 0, n - 2)
-    one_hot = j[:, None] == jnp.arange(n - 1)[None, :]
-
-    def take(table: jax.Array) -> jax.Array:
-        return jnp.sum(jnp.where(one_hot, table[None, :], 0.0), axis=1)
-
-    x_lo, x_hi = take(xp[:-1]), take(xp[1:])
-    f_lo, f_hi = take(fp[:-1]), take(fp[1:])
+    x_lo, x_hi, f_lo, f_hi = xp[j], xp[j + 1], fp[j], fp[j + 1]
     w = jnp.clip((x - x_lo) / (x_hi - x_lo), 0.0, 1.0)
     return f_lo + w * (f_hi - f_lo)
 

@@ -1,0 +1,538 @@
+"""Skill recovery benchmark: batched JAX recovery against SciPy SLSQP, plus skill throughput.
+
+Usage::
+
+    python -m benchmarks.recovery [--num-segments 10000 --slsqp-subset 100 \\
+        --out benchmarks/results/recovery.json]
+
+Segments come from three sources, so that not everything lies on the skill manifold:
+
+* ``generator``: random skills from the generator itself (exact round trips);
+* ``lane_change``: synthetic lane changes (a logistic lateral profile over a speed profile that
+  varies smoothly in time, with 2 cm position noise; heading and speed are derived from the
+  noisy positions), cut with :func:`asap_jax.skills.segment_demonstration`;
+* ``traffic``: tracks of the rule-driven traffic of ``envs.make("highway")`` with a zero ego
+  action (skipped with a note when the environment is not importable).
+
+For both semantics the same segments are solved by the batched JAX recovery (all of them, in
+one call) and, on a random subset, by SciPy SLSQP as the paper and the released code do: two
+starts (0, ±15°, 5 m/s), the original bounds, ``tol=1e-5``, finite-difference gradients, on the
+reference semantics with a NumPy transcription of the original generator. The paper-semantics
+SLSQP minimises the same loss as the JAX recovery (through the jitted JAX loss and its exact
+gradient, which only helps SLSQP), from the analogous two starts. Compile time is reported
+apart from the run time; every timing blocks until the results are ready and is the best of
+``--repeats`` runs. Absolute numbers on a shared machine are noise: the ratios measured in the
+same run are the result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import optimize
+
+from asap_jax import skills
+from asap_jax.skills import reference
+from asap_jax.skills.recovery import REFERENCE_HIGH, REFERENCE_LOW
+
+HORIZON = 10
+DT = 0.1
+
+
+# --------------------------------------------------------------------------------------------
+# Data.
+
+
+def _lane_change_track(rng: np.random.Generator, num_steps: int) -> np.ndarray:
+    """One synthetic lane-change track (num_steps, 4) [x, y, heading, speed] in the world frame."""
+    t = np.arange(num_steps) * DT
+    base = rng.uniform(1.0, 9.5)
+    speed = base + rng.uniform(0.0, 2.0) * np.sin(rng.uniform(0.2, 1.2) * t + rng.uniform(0, 6))
+    speed = np.clip(speed, 0.0, 10.0)
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * DT)])
+    offset = rng.choice([-1.0, 1.0]) * rng.uniform(2.5, 4.0)  # one lane, m
+    centre = rng.uniform(0.2, 0.8) * s[-1]
+    width = rng.uniform(2.0, 8.0)  # m of travel over which most of the change happens
+    lateral = offset / (1.0 + np.exp(-(s - centre) / width))
+    xy = np.stack([s, lateral], axis=1) + rng.normal(0.0, 0.02, (num_steps, 2))
+    heading0 = rng.uniform(-np.pi, np.pi)
+    rot = np.array([[np.cos(heading0), -np.sin(heading0)], [np.sin(heading0), np.cos(heading0)]])
+    xy = xy @ rot.T + rng.uniform(-200.0, 200.0, 2)
+    vel = np.gradient(xy, DT, axis=0)
+    heading = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))
+    return np.concatenate([xy, heading[:, None], np.linalg.norm(vel, axis=1)[:, None]], axis=1)
+
+
+def lane_change_segments(rng: np.random.Generator, num: int) -> dict[str, np.ndarray]:
+    """``num`` ego-frame segments (num, T, 4) with v0, a0 from synthetic lane changes."""
+    per_track = 10
+    tracks = np.stack(
+        [_lane_change_track(rng, per_track * HORIZON + 1) for _ in range(-(-num // per_track))]
+    ).astype(np.float32)
+    cut = jax.vmap(lambda w: skills.segment_demonstration(w, HORIZON, DT))
+    segments, v0, a0, _ = cut(jnp.asarray(tracks))
+    return {
+        "segments": np.asarray(segments).reshape(-1, HORIZON, 4)[:num],
+        "v0": np.asarray(v0).reshape(-1)[:num],
+        "a0": np.asarray(a0).reshape(-1)[:num],
+    }
+
+
+def generator_segments(key: jax.Array, space: skills.SkillSpace, num: int) -> dict:
+    """``num`` exact skills from uniformly random θ, v0 ∈ [0, 10] m/s, a0 ∈ [−2, 2] m/s²."""
+    k_u, k_v, k_a = jax.random.split(key, 3)
+    action = jax.random.uniform(k_u, (num, 4), minval=-1.0, maxval=1.0)
+    theta = jax.vmap(lambda a: skills.to_physical(space, a))(action)
+    v0 = jax.random.uniform(k_v, (num,), minval=0.0, maxval=10.0)
+    a0 = jax.random.uniform(k_a, (num,), minval=-2.0, maxval=2.0)
+    traj = jax.jit(jax.vmap(lambda t, v, a: skills.generate(space, t, v, a)))(theta, v0, a0)
+    return {
+        "segments": np.asarray(traj[..., :4]),
+        "v0": np.asarray(v0),
+        "a0": np.asarray(a0),
+    }
+
+
+def traffic_segments(key: jax.Array, num: int, num_episodes: int) -> tuple[dict | None, str]:
+    """Segments of rule-driven traffic tracks from ``envs.make("highway")``, if available."""
+    try:
+        import envs
+
+        env, params = envs.make("highway")
+    except Exception as err:  # the environment is optional for this benchmark
+        return None, f"envs.make('highway') unavailable: {type(err).__name__}: {err}"
+
+    steps = 20 * HORIZON + 1
+
+    def rollout(episode_key):
+        reset_key, step_key = jax.random.split(episode_key)
+        _, state = env.reset(reset_key, params)
+
+        def body(state, k):
+            _, state, *_ = env.step(k, state, jnp.zeros(2), params)
+            t = state.traffic
+            return state, (jnp.stack([t.x, t.y, t.heading, t.speed], axis=-1), t.valid)
+
+        t0 = state.traffic
+        first = (jnp.stack([t0.x, t0.y, t0.heading, t0.speed], axis=-1), t0.valid)
+        _, (states, valid) = jax.lax.scan(body, state, jax.random.split(step_key, steps - 1))
+        states = jnp.concatenate([first[0][None], states])
+        valid = jnp.concatenate([first[1][None], valid])
+        return states, valid  # (steps, N, 4), (steps, N)
+
+    try:
+        states, valid = jax.jit(jax.vmap(rollout))(jax.random.split(key, num_episodes))
+    except Exception as err:
+        return None, f"highway rollout failed: {type(err).__name__}: {err}"
+    states = np.asarray(states).transpose(0, 2, 1, 3).reshape(-1, steps, 4)  # (E·N, steps, 4)
+    valid = np.asarray(valid).transpose(0, 2, 1).reshape(-1, steps)
+    cut = jax.vmap(lambda w: skills.segment_demonstration(w, HORIZON, DT))
+    segments, v0, a0, _ = cut(jnp.asarray(states, jnp.float32))
+    num_windows = (steps - 1) // HORIZON
+    idx = np.arange(num_windows)[:, None] * HORIZON + np.arange(HORIZON + 1)[None, :]
+    ok = valid[:, idx].all(axis=-1).reshape(-1)  # window valid from its start to its end
+    segments = np.asarray(segments).reshape(-1, HORIZON, 4)[ok]
+    v0, a0 = np.asarray(v0).reshape(-1)[ok], np.asarray(a0).reshape(-1)[ok]
+    moving = np.abs(segments[:, -1, :2]).sum(-1) > 0.0
+    segments, v0, a0 = segments[moving], v0[moving], a0[moving]
+    if len(segments) == 0:
+        return None, "highway rollout produced no valid traffic windows"
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(segments), size=min(num, len(segments)), replace=False)
+    note = f"{len(segments)} valid traffic windows from {num_episodes} episodes, used {len(pick)}"
+    return {"segments": segments[pick], "v0": v0[pick], "a0": a0[pick]}, note
+
+
+def to_reference_windows(segments: np.ndarray, v0: np.ndarray) -> np.ndarray:
+    """(M, T, 4) ego-frame [x, y, heading, speed] -> (M, T + 1, 4) [x, y, speed, yaw_deg]."""
+    start = np.stack([np.zeros_like(v0), np.zeros_like(v0), v0, np.zeros_like(v0)], axis=-1)[
+        :, None
+    ]
+    body = np.stack(
+        [segments[..., 0], segments[..., 1], segments[..., 3], np.degrees(segments[..., 2])],
+        axis=-1,
+    )
+    return np.concatenate([start, body], axis=1).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# SciPy SLSQP baselines.
+
+
+def numpy_reference_generate(lat_m, yaw_deg, v0, v1, horizon=HORIZON) -> np.ndarray:
+    """The original generator's eight steps in NumPy (300-sample path, as released)."""
+    v1 = np.clip(v1, v0 - 2 * horizon, v0 + 2 * horizon)
+    H = 30.0
+    s1 = np.tan(np.deg2rad(yaw_deg))
+    c3 = (s1 * H - 2 * lat_m) / H**3
+    c2 = (s1 - 3 * c3 * H**2) / (2 * H)
+    x = np.arange(300) / 10.0
+    y = c2 * x**2 + c3 * x**3
+    yaw = np.degrees(np.arctan(np.diff(y) / np.diff(x)))
+    yaw = np.append(yaw, yaw[-1])
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    T = 3.0
+    b3 = (2 * v0 - 2 * v1) / T**3
+    b2 = -1.5 * b3 * T
+    t = np.arange(horizon + 1) * 0.1
+    dist = v0 * t + b2 * t**3 / 3 + b3 * t**4 / 4
+    s = np.concatenate([[0.0], np.cumsum(np.clip(np.diff(dist), 0.0, 1.0))])
+    px, py, pyaw = np.interp(s, arc, x), np.interp(s, arc, y), np.interp(s, arc, yaw)
+    speed = np.hypot(np.diff(px), np.diff(py)) * 10.0
+    speed = np.append(speed, speed[-1])
+    return np.stack([px, py, speed, pyaw], axis=1)
+
+
+def _reference_l1(gen: np.ndarray, ref: np.ndarray) -> float:
+    d = gen - ref
+    return float(
+        np.linalg.norm(d[:, :2], axis=1).sum() + np.abs(d[:, 2]).sum() + np.abs(d[:, 3]).sum()
+    )
+
+
+def slsqp_reference(windows: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """The original recovery: SLSQP, 2 starts, original bounds, tol 1e-5, v0 re-derived."""
+    bounds = list(zip(REFERENCE_LOW, REFERENCE_HIGH, strict=True))
+    params, costs = [], []
+    start = time.perf_counter()
+    for ref in windows.astype(np.float64):
+        v0 = float(np.clip(np.sqrt(ref[0, 2] ** 2 + ref[0, 3] ** 2), 0.1, 9.9))
+
+        def cost(u, ref=ref, v0=v0):
+            return _reference_l1(numpy_reference_generate(u[0], u[1], v0, u[2]), ref)
+
+        best = None
+        for yaw0 in (15.0, -15.0):
+            res = optimize.minimize(
+                cost, np.array([0.0, yaw0, 5.0]), method="SLSQP", bounds=bounds, tol=1e-5
+            )
+            if best is None or res.fun < best.fun:
+                best = res
+        p = best.x.copy()
+        p[2] = np.clip(p[2], v0 - 2 * HORIZON, v0 + 2 * HORIZON)
+        params.append(p)
+        costs.append(best.fun)
+    return np.array(params), np.array(costs), time.perf_counter() - start
+
+
+def slsqp_paper(
+    space: skills.SkillSpace, config: skills.RecoveryConfig, data: dict
+) -> tuple[np.ndarray, float]:
+    """SLSQP on the paper semantics with the JAX recovery's loss; returns (theta, seconds)."""
+    segments, v0s, a0s = data["segments"], data["v0"], data["a0"]
+
+    def loss(theta, segment, v0, a0):
+        traj = skills.generate(space, theta, v0, a0)
+        dh = traj[:, 2] - segment[:, 2]
+        dh = jnp.arctan2(jnp.sin(dh), jnp.cos(dh))
+        err = (
+            jnp.sum((traj[:, :2] - segment[:, :2]) ** 2)
+            + jnp.sum((config.heading_weight_m_per_rad * dh) ** 2)
+            + jnp.sum((config.speed_weight_s * (traj[:, 3] - segment[:, 3])) ** 2)
+        )
+        return err
+
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    value_and_grad(jnp.zeros(4), segments[0], v0s[0], a0s[0])  # compile outside the timing
+    bounds = list(zip(space.low, space.high, strict=True))
+    thetas = []
+    start = time.perf_counter()
+    for segment, v0, a0 in zip(segments, v0s, a0s, strict=True):
+
+        def fun(theta, segment=segment, v0=v0, a0=a0):
+            value, grad = value_and_grad(jnp.asarray(theta, jnp.float32), segment, v0, a0)
+            return float(value), np.asarray(grad, np.float64)
+
+        best = None
+        for phi0 in (math.radians(15.0), -math.radians(15.0)):
+            # ftol is absolute: the squared-metre loss is ~1e-4 near the optimum, so the
+            # original tol=1e-5 would stop SLSQP early; 1e-10 lets it reach its floor.
+            res = optimize.minimize(
+                fun,
+                np.array([0.0, phi0, 5.0, 0.0]),
+                jac=True,
+                method="SLSQP",
+                bounds=bounds,
+                tol=1e-10,
+            )
+            if best is None or res.fun < best.fun:
+                best = res
+        thetas.append(np.clip(best.x, space.low, space.high))
+    return np.array(thetas), time.perf_counter() - start
+
+
+# --------------------------------------------------------------------------------------------
+# Measurement helpers.
+
+
+def _timed(fn, *args, repeats: int) -> tuple[Any, float, float]:
+    """(result, first-call seconds incl. compile, best of ``repeats`` later calls)."""
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - start
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - start)
+    return out, first - best, best
+
+
+def _stats(values: np.ndarray) -> dict[str, float]:
+    values = np.asarray(values, np.float64)
+    return {
+        "mean": float(values.mean()),
+        "median": float(np.median(values)),
+        "p95": float(np.percentile(values, 95)),
+        "max": float(values.max()),
+    }
+
+
+def _paper_position_error(space, theta, data) -> np.ndarray:
+    gen = jax.jit(jax.vmap(lambda t, v, a: skills.generate(space, t, v, a)))
+    traj = np.asarray(gen(jnp.asarray(theta, jnp.float32), data["v0"], data["a0"]))
+    return np.linalg.norm(traj[..., :2] - data["segments"][..., :2], axis=-1).mean(-1)
+
+
+def _reference_errors(params: np.ndarray, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    v0 = np.clip(np.hypot(windows[:, 0, 2], windows[:, 0, 3]), 0.1, 9.9)
+    p = jnp.asarray(params, jnp.float32)
+    gen = jax.jit(jax.vmap(reference.generate))(p[:, 0], p[:, 1], jnp.asarray(v0), p[:, 2])
+    gen = np.asarray(gen)
+    pos = np.linalg.norm(gen[..., :2] - windows[..., :2], axis=-1).mean(-1)
+    diff = gen - windows
+    l1 = (
+        np.linalg.norm(diff[..., :2], axis=-1).sum(-1)
+        + np.abs(diff[..., 2]).sum(-1)
+        + np.abs(diff[..., 3]).sum(-1)
+    )
+    return pos, l1
+
+
+def skill_throughput(space: skills.SkillSpace, batches: list[int], repeats: int) -> list[dict]:
+    rows = []
+    paper_fn = jax.jit(jax.vmap(lambda t, v, a: skills.generate(space, t, v, a)))
+    ref_fn = jax.jit(jax.vmap(reference.generate))
+    for batch in batches:
+        key = jax.random.key(batch)
+        action = jax.random.uniform(key, (batch, 4), minval=-1.0, maxval=1.0)
+        theta = jax.vmap(lambda a: skills.to_physical(space, a))(action)
+        v0 = 5.0 * (action[:, 0] + 1.0)
+        _, compile_s, run_s = _timed(paper_fn, theta, v0, action[:, 1], repeats=repeats)
+        rows.append(
+            {
+                "semantics": "paper",
+                "batch": batch,
+                "compile_s": compile_s,
+                "run_s": run_s,
+                "skills_per_s": batch / run_s,
+            }
+        )
+        lat, yaw, v1 = 5.0 * action[:, 0], 30.0 * action[:, 1], 5.0 * (action[:, 2] + 1.0)
+        _, compile_s, run_s = _timed(ref_fn, lat, yaw, v0, v1, repeats=repeats)
+        rows.append(
+            {
+                "semantics": "reference",
+                "batch": batch,
+                "compile_s": compile_s,
+                "run_s": run_s,
+                "skills_per_s": batch / run_s,
+            }
+        )
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--num-segments", type=int, default=10000)
+    parser.add_argument("--slsqp-subset", type=int, default=100)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--traffic-episodes", type=int, default=16)
+    parser.add_argument("--skill-batches", type=int, nargs="+", default=[1024, 16384])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="benchmarks/results/recovery.json")
+    args = parser.parse_args(argv)
+
+    space = skills.SkillSpace(horizon=HORIZON, dt=DT)
+    config = skills.RecoveryConfig()
+    rng = np.random.default_rng(args.seed)
+    key = jax.random.key(args.seed)
+    gen_key, traffic_key, rec_key = jax.random.split(key, 3)
+
+    # 1. Segments: 40% generator, 30% lane changes, 30% traffic (lane changes if no env).
+    n = args.num_segments
+    n_gen = int(0.4 * n)
+    n_traffic = int(0.3 * n)
+    traffic, traffic_note = traffic_segments(traffic_key, n_traffic, args.traffic_episodes)
+    n_traffic = 0 if traffic is None else len(traffic["segments"])
+    parts = {
+        "generator": generator_segments(gen_key, space, n_gen),
+        "lane_change": lane_change_segments(rng, n - n_gen - n_traffic),
+    }
+    if traffic is not None:
+        parts["traffic"] = traffic
+    names = list(parts)
+    source = np.concatenate([np.full(len(parts[k]["segments"]), i) for i, k in enumerate(names)])
+    data = {
+        f: np.concatenate([parts[k][f] for k in names]).astype(np.float32)
+        for f in ("segments", "v0", "a0")
+    }
+    counts = ", ".join(f"{k}={len(parts[k]['segments'])}" for k in names)
+    print(f"segments: {len(source)} ({counts})")
+    print(f"traffic: {traffic_note}")
+    subset = np.sort(
+        rng.choice(len(source), size=min(args.slsqp_subset, len(source)), replace=False)
+    )
+    sub = {f: v[subset] for f, v in data.items()}
+
+    results: dict[str, Any] = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpu_count": os.cpu_count(),
+            "jax": jax.__version__,
+            "backend": jax.default_backend(),
+        },
+        "num_segments": len(source),
+        "sources": {k: len(parts[k]["segments"]) for k in names},
+        "traffic_note": traffic_note,
+        "slsqp_subset": len(subset),
+        "config": {k: getattr(config, k) for k in config.__dataclass_fields__},
+    }
+
+    # 2. Paper semantics: JAX on everything, SLSQP on the subset.
+    recover_batch = skills.make_recovery(space, config)
+    out, compile_s, run_s = _timed(
+        recover_batch, data["segments"], data["v0"], data["a0"], rec_key, repeats=args.repeats
+    )
+    jax_err = np.asarray(out.error)
+    slsqp_theta, slsqp_s = slsqp_paper(space, config, sub)
+    slsqp_err = _paper_position_error(space, slsqp_theta, sub)
+    paper_res = {
+        "jax": {
+            "compile_s": compile_s,
+            "run_s": run_s,
+            "segments_per_s": len(source) / run_s,
+            "position_error_m": _stats(jax_err),
+            "position_error_m_by_source": {
+                k: _stats(jax_err[source == i]) for i, k in enumerate(names)
+            },
+            "position_error_m_subset": _stats(jax_err[subset]),
+        },
+        "slsqp": {
+            "run_s": slsqp_s,
+            "segments_per_s": len(subset) / slsqp_s,
+            "position_error_m_subset": _stats(slsqp_err),
+        },
+    }
+    paper_res["speed_ratio"] = (
+        paper_res["jax"]["segments_per_s"] / paper_res["slsqp"]["segments_per_s"]
+    )
+    results["paper"] = paper_res
+
+    # 3. Reference semantics: windows [x, y, speed, yaw_deg]; generator part re-made with the
+    # reference generator so it lies on that manifold; v0 re-derived as in the original.
+    k_ref = jax.random.fold_in(gen_key, 1)
+    kp = jax.random.uniform(k_ref, (n_gen, 4))
+    lo, hi = jnp.asarray(REFERENCE_LOW), jnp.asarray(REFERENCE_HIGH)
+    p = lo + kp[:, :3] * (hi - lo)
+    v0_ref = 0.1 + 9.8 * kp[:, 3]
+    ref_gen = np.asarray(jax.jit(jax.vmap(reference.generate))(p[:, 0], p[:, 1], v0_ref, p[:, 2]))
+    off = source != names.index("generator")
+    windows = np.concatenate(
+        [ref_gen, to_reference_windows(data["segments"][off], data["v0"][off])]
+    ).astype(np.float32)
+    ref_source = np.concatenate([source[~off], source[off]])
+    ref_recover = skills.make_reference_recovery(config)
+    (ref_params, ref_cost), compile_s, run_s = _timed(
+        ref_recover, windows, None, rec_key, repeats=args.repeats
+    )
+    ref_pos, ref_l1 = _reference_errors(np.asarray(ref_params), windows)
+    sub_ref = np.sort(
+        rng.choice(len(windows), size=min(args.slsqp_subset, len(windows)), replace=False)
+    )
+    slsqp_params, slsqp_cost, slsqp_s = slsqp_reference(windows[sub_ref])
+    slsqp_pos, slsqp_l1 = _reference_errors(slsqp_params, windows[sub_ref])
+    ref_res = {
+        "jax": {
+            "compile_s": compile_s,
+            "run_s": run_s,
+            "segments_per_s": len(windows) / run_s,
+            "position_error_m": _stats(ref_pos),
+            "l1_cost": _stats(ref_l1),
+            "l1_cost_by_source": {k: _stats(ref_l1[ref_source == i]) for i, k in enumerate(names)},
+            "position_error_m_subset": _stats(ref_pos[sub_ref]),
+            "l1_cost_subset": _stats(ref_l1[sub_ref]),
+        },
+        "slsqp": {
+            "run_s": slsqp_s,
+            "segments_per_s": len(sub_ref) / slsqp_s,
+            "position_error_m_subset": _stats(slsqp_pos),
+            "l1_cost_subset": _stats(slsqp_l1),
+        },
+    }
+    ref_res["speed_ratio"] = ref_res["jax"]["segments_per_s"] / ref_res["slsqp"]["segments_per_s"]
+    results["reference"] = ref_res
+
+    # 4. Skill generation throughput.
+    results["skill_throughput"] = skill_throughput(space, args.skill_batches, args.repeats)
+
+    _print_tables(results)
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=2)
+    print(f"wrote {args.out}")
+    return results
+
+
+def _print_tables(results: dict) -> None:
+    print()
+    print(
+        f"{'semantics':<10} {'method':<7} {'segments':>8} {'compile s':>9} {'seg/s':>10} "
+        f"{'ratio':>8}  {'pos err mean/median/p95 (cm) on SLSQP subset':<44} {'L1 mean':>8}"
+    )
+    for sem in ("paper", "reference"):
+        r = results[sem]
+        for method in ("jax", "slsqp"):
+            m = r[method]
+            e = m["position_error_m_subset"]
+            l1 = m.get("l1_cost_subset", {}).get("mean", float("nan"))
+            count = results["num_segments"] if method == "jax" else results["slsqp_subset"]
+            compile_s = f"{m['compile_s']:.1f}" if "compile_s" in m else "-"
+            ratio = f"{r['speed_ratio']:.0f}x" if method == "jax" else "1x"
+            err = f"{100 * e['mean']:.2f} / {100 * e['median']:.2f} / {100 * e['p95']:.2f}"
+            print(
+                f"{sem:<10} {method:<7} {count:>8} {compile_s:>9} {m['segments_per_s']:>10.1f} "
+                f"{ratio:>8}  {err:<44} {l1:>8.4f}"
+            )
+    print()
+    print("JAX error on all segments by source, mean / median / p95 position error (cm):")
+    for src, e in results["paper"]["jax"]["position_error_m_by_source"].items():
+        print(
+            f"  paper     {src:<12} {100 * e['mean']:.3f} / {100 * e['median']:.3f} / "
+            f"{100 * e['p95']:.3f}"
+        )
+    for src, e in results["reference"]["jax"]["l1_cost_by_source"].items():
+        print(f"  reference {src:<12} L1 cost {e['mean']:.4f} / {e['median']:.4f} / {e['p95']:.4f}")
+    print()
+    print(f"{'semantics':<10} {'batch':>6} {'compile s':>9} {'skills/s':>12}")
+    for row in results["skill_throughput"]:
+        print(
+            f"{row['semantics']:<10} {row['batch']:>6} {row['compile_s']:>9.2f} "
+            f"{row['skills_per_s']:>12.0f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
