@@ -1,0 +1,671 @@
+"""The ASAP-RL pipeline (paper Algorithm 1) as cached stages over a run directory.
+
+Stages and their artifacts in ``run_dir``:
+
+    1 demos      demos.npz            expert demonstrations in control space
+    2 recovery   recovered.npz        skill parameters θ of every T-step segment (D_θ)
+    3 actor      actor.msgpack        the actor pretrained on D_θ (+ actor_history.json)
+    4 critic     critic/, critic.msgpack  twin critics fitted with the actor frozen (D'_θ)
+    5 asap_rl    asap_rl/             SAC over skills from both pretrained networks
+    6 evaluate   summary.json, learning_curves.png, episode_*.gif
+
+A stage whose artifact exists is skipped, so a rerun (or ``--resume``) continues where the run
+stopped; the two training stages resume from their own checkpoints. ``config.json`` holds the
+pipeline configuration, and a resume with a different one is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from asap_jax import demos as demos_lib
+from asap_jax import skills
+from asap_jax.agents.sac import SAC, make_sac
+from asap_jax.priors import pretrain_actor
+from asap_jax.skill_env import SkillEnv
+from asap_jax.train import TrainConfig, run
+from experiments.presets import PipelineConfig
+
+METRICS = ("return", "success", "road_completion", "collision", "passed_cars")
+METRIC_TITLES = {
+    "return": "episode reward",
+    "success": "success rate",
+    "road_completion": "road completion",
+    "collision": "collision rate",
+    "passed_cars": "passed cars / episode",
+}
+
+
+class RunDirError(RuntimeError):
+    """The run directory belongs to another configuration or is unusable."""
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+
+def to_jsonable(value: Any) -> Any:
+    """Dataclasses, tuples and NumPy scalars to plain JSON values."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def write_json(path: Path, payload: Any) -> None:
+    """Write JSON atomically."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(to_jsonable(payload), indent=2))
+    os.replace(tmp, path)
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write bytes atomically (temp file, fsync, rename)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_params(path: Path, template: Any) -> Any:
+    """Network parameters saved by ``write_bytes(flax.serialization.to_bytes(...))``."""
+    try:
+        return flax.serialization.from_bytes(template, path.read_bytes())
+    except Exception as err:  # msgpack and structure errors alike mean "not these networks"
+        raise RunDirError(
+            f"{path} does not hold parameters of this network ({err}); delete it to redo the stage."
+        ) from err
+
+
+@dataclasses.dataclass
+class Context:
+    """What every stage needs: config, environments, agent, output folder and a logger."""
+
+    config: PipelineConfig
+    run_dir: Path
+    env: Any
+    env_params: Any
+    skill_env: SkillEnv
+    sac: SAC
+    progress: bool
+    log: Callable[[str], None]
+    timings: dict[str, float]
+
+    @property
+    def train_env(self) -> Any:
+        """The auto-resetting skill-space environment the trainers use."""
+        return envs.AutoResetWrapper(self.skill_env)
+
+
+def build_context(
+    config: PipelineConfig,
+    run_dir: str | os.PathLike,
+    *,
+    resume: bool,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> Context:
+    """Create (or reopen with ``resume``) the run directory and build env and agent."""
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    config_json = to_jsonable(config)
+    if config_path.exists():
+        saved = json.loads(config_path.read_text())
+        if not resume:
+            raise RunDirError(
+                f"{run_dir} already holds a run; pass --resume to continue it or choose another "
+                "--run-dir."
+            )
+        if saved != config_json:
+            diff = sorted(
+                k for k in set(saved) | set(config_json) if saved.get(k) != config_json.get(k)
+            )
+            raise RunDirError(
+                f"{run_dir} holds a run with a different configuration (differs in: "
+                f"{', '.join(diff)}); resume it with the same options or use another --run-dir."
+            )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(config_path, config_json)
+    env, env_params = envs.make("highway", **config.env)
+    skill_env = SkillEnv(env, skill=config.skill, horizon=config.horizon)
+    obs_shape = tuple(env.observation_shape)
+    sac = make_sac(config.sac, obs_shape, env.observation_dtype, skill_env.action_size)
+    timings = {}
+    timing_path = run_dir / "timings.json"
+    if timing_path.exists():
+        timings = json.loads(timing_path.read_text())
+    return Context(config, run_dir, env, env_params, skill_env, sac, progress, log, timings)
+
+
+def _timed(ctx: Context, stage: str, fn: Callable[[], Any]) -> Any:
+    start = time.perf_counter()
+    out = fn()
+    ctx.timings[stage] = ctx.timings.get(stage, 0.0) + time.perf_counter() - start
+    write_json(ctx.run_dir / "timings.json", ctx.timings)
+    return out
+
+
+def policy(sac: SAC, actor_params: Any, deterministic: bool) -> Callable:
+    """``(obs (B, ...), key) -> actions (B, k)`` of an actor."""
+    return lambda obs, key: sac.act(actor_params, obs, key, deterministic)
+
+
+def fresh_actor(ctx: Context, seed_offset: int) -> Any:
+    return ctx.sac.init(jax.random.PRNGKey(ctx.config.seed + seed_offset)).actor_params
+
+
+def _train_config(base: TrainConfig, updates: int) -> TrainConfig:
+    """``base`` with the number of chunks that gives at least ``updates`` updates."""
+    per_chunk = base.iterations_per_chunk * base.updates_per_iteration
+    return dataclasses.replace(base, num_chunks=max(1, -(-updates // per_chunk)))
+
+
+# ------------------------------------------------------------------------------------ stages
+
+
+def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
+    """Stage 1: expert demonstrations in control space."""
+    path = ctx.run_dir / "demos.npz"
+    template = ctx.env.reset_state(jax.random.PRNGKey(0), ctx.env_params)
+    if path.exists():
+        demos = demos_lib.load(path, template)
+        ctx.log(f"[1/6] demonstrations: cached {path.name} ({demos.num_episodes} episodes)")
+        return demos
+    cfg = ctx.config
+    key = jax.random.PRNGKey(cfg.seed + 1)
+
+    def collect():
+        if cfg.expert == "rule":
+            return demos_lib.collect_rule_expert(
+                ctx.env,
+                ctx.env_params,
+                key,
+                num_episodes=cfg.demo_episodes,
+                horizon=cfg.horizon,
+                max_steps=cfg.demo_max_steps,
+                expert=cfg.rule_expert,
+            )
+        # The paper's RL expert: skill-space SAC without priors, rolled out deterministically.
+        train_cfg = cfg.expert_train or cfg.train
+        state, _ = run(
+            train_cfg,
+            ctx.train_env,
+            ctx.env_params,
+            ctx.sac,
+            key=jax.random.PRNGKey(cfg.seed + 11),
+            run_dir=ctx.run_dir / "expert_rl",
+            resume=True,
+            progress=ctx.progress,
+        )
+        return demos_lib.collect_skill_agent(
+            ctx.skill_env,
+            ctx.env_params,
+            key,
+            policy(ctx.sac, state.agent.actor_params, True),
+            num_episodes=cfg.demo_episodes,
+            max_decisions=-(-cfg.demo_max_steps // cfg.horizon),
+        )
+
+    demos = _timed(ctx, "demos", collect)
+    demos.metadata.update(env=to_jsonable(cfg.env), seed=cfg.seed + 1)
+    ctx.log(
+        f"[1/6] demonstrations: {demos.num_episodes} {cfg.expert}-expert episodes, success "
+        f"{demos.success.mean():.2f}, {demos.num_segments()} segments of {cfg.horizon} steps"
+    )
+    if cfg.demo_successful_only or cfg.expert == "rl":
+        demos = demos.select(demos.success)
+        if demos.num_episodes == 0:
+            raise RuntimeError(
+                "no successful expert episode to learn from; train the expert longer "
+                "(expert_train) or use --expert rule."
+            )
+    demos_lib.save(demos, path)
+    return demos
+
+
+def stage_recovery(ctx: Context, demos: demos_lib.Demonstrations) -> dict[str, np.ndarray]:
+    """Stage 2: recover θ for every demonstration segment (batched, jitted)."""
+    path = ctx.run_dir / "recovered.npz"
+    if path.exists():
+        with np.load(path) as f:
+            data = {k: f[k] for k in f.files}
+        ctx.log(f"[2/6] recovery: cached {path.name} ({len(data['action'])} segments)")
+        return data
+    cfg = ctx.config
+
+    def recover_all():
+        seg = demos_lib.segments(demos)
+        if len(seg["episode"]) == 0:
+            raise RuntimeError("the demonstrations hold no complete skill segment.")
+        world = seg["world"]
+        origin = world[:, 0]
+        local = jax.vmap(skills.to_ego)(world[:, 1:, :4], origin[:, :2], origin[:, 2])
+        v0, a0 = origin[:, 3], origin[:, 4]
+        actions, errors = [], []
+        key = jax.random.PRNGKey(cfg.seed + 2)
+        for start in range(0, len(v0), cfg.recovery_batch):
+            sl = slice(start, start + cfg.recovery_batch)
+            n = len(v0[sl])
+            pad = cfg.recovery_batch - n  # one compiled shape for every batch
+            padf = lambda x, pad=pad: np.concatenate([x, np.repeat(x[-1:], pad, 0)])
+            key, k = jax.random.split(key)
+            if cfg.skill == "paper":
+                space = ctx.skill_env.space
+                res = skills.recover(
+                    space,
+                    padf(np.asarray(local[sl])),
+                    padf(v0[sl]),
+                    padf(a0[sl]),
+                    key=k,
+                    config=cfg.recovery,
+                )
+                actions.append(np.asarray(res.action)[:n])
+                errors.append(np.asarray(res.error)[:n])
+            else:
+                windows = reference_windows(np.asarray(local[sl]))
+                params, _ = skills.reference.recover(
+                    padf(windows), padf(v0[sl]), key=k, config=cfg.recovery
+                )
+                params = np.asarray(params)[:n]
+                actions.append(np.asarray(jax.vmap(skills.reference.params_to_action)(params)))
+                gen = jax.vmap(
+                    lambda p, v: skills.reference.generate(p[0], p[1], v, p[2], cfg.horizon)
+                )(params, v0[sl])
+                err = np.linalg.norm(np.asarray(gen)[:, 1:, :2] - windows[:, 1:, :2], axis=-1)
+                errors.append(err.mean(-1))
+        return {
+            "episode": seg["episode"],
+            "index": seg["index"],
+            "action": np.concatenate(actions).astype(np.float32),
+            "error": np.concatenate(errors).astype(np.float32),
+        }
+
+    data = _timed(ctx, "recovery", recover_all)
+    err = data["error"]
+    stats = {
+        "segments": len(err),
+        "error_mean_m": float(err.mean()),
+        "error_median_m": float(np.median(err)),
+        "error_p95_m": float(np.percentile(err, 95)),
+        "seconds": ctx.timings["recovery"],
+    }
+    write_json(ctx.run_dir / "recovery_stats.json", stats)
+    ctx.log(
+        f"[2/6] recovery: {len(err)} segments in {stats['seconds']:.1f} s, position error "
+        f"mean {stats['error_mean_m']:.3f} m, median {stats['error_median_m']:.3f} m, "
+        f"p95 {stats['error_p95_m']:.3f} m"
+    )
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **data)
+    os.replace(tmp, path)
+    return data
+
+
+def reference_windows(local: np.ndarray) -> np.ndarray:
+    """Ego-frame (M, T, 4) [x, y, heading, speed] to the original's (M, T + 1, 4) windows
+    [x, y, speed, yaw_deg] with the start point at the origin."""
+    m = local.shape[0]
+    start = np.zeros((m, 1, 4), local.dtype)
+    start[:, 0, 2] = local[:, 0, 3]
+    body = np.stack([local[..., 0], local[..., 1], local[..., 3], np.degrees(local[..., 2])], -1)
+    return np.concatenate([start, body], axis=1)
+
+
+def demo_observations(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> Any:
+    """The observation at the start of every recovered segment (rendered from the scenes)."""
+    scenes = jax.tree_util.tree_map(
+        lambda x: jnp.asarray(x)[data["episode"], data["index"]], demos.scenes
+    )
+    observe = jax.jit(jax.vmap(ctx.env.observe, in_axes=(0, None)))
+    return observe(scenes, ctx.env_params)
+
+
+def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> Any:
+    """Stage 3: pretrain the actor on D_θ (paper Eq. 2)."""
+    path = ctx.run_dir / "actor.msgpack"
+    template = fresh_actor(ctx, 3)
+    if path.exists():
+        ctx.log(f"[3/6] actor pretraining: cached {path.name}")
+        return read_params(path, template)
+
+    def train():
+        obs = demo_observations(ctx, demos, data)
+        return pretrain_actor(
+            ctx.sac,
+            template,
+            obs,
+            data["action"],
+            jax.random.PRNGKey(ctx.config.seed + 3),
+            ctx.config.actor_pretrain,
+        )
+
+    params, history = _timed(ctx, "actor_pretrain", train)
+    write_json(ctx.run_dir / "actor_history.json", history)
+    ctx.log(
+        f"[3/6] actor pretraining: held-out NLL {history[0]['val_nll']:.3f} -> "
+        f"{min(h['val_nll'] for h in history):.3f} over {len(history) - 1} epochs"
+    )
+    write_bytes(path, flax.serialization.to_bytes(params))
+    return params
+
+
+def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
+    """Stage 4: fit the twin critics by SAC policy evaluation with the pretrained actor frozen.
+
+    The frozen actor collects D'_θ in the environment; only the critics (and their targets)
+    learn, for ``critic_pretrain_updates`` updates (the original: 4000).
+    """
+    path = ctx.run_dir / "critic.msgpack"
+    cfg = ctx.config
+    fresh = ctx.sac.init(jax.random.PRNGKey(cfg.seed + 4))
+    template = {"critic": fresh.critic_params, "target": fresh.target_critic_params}
+    if path.exists():
+        ctx.log(f"[4/6] critic pretraining: cached {path.name}")
+        saved = read_params(path, template)
+        return saved["critic"], saved["target"]
+    frozen_cfg = dataclasses.replace(cfg.sac, freeze_actor_updates=cfg.critic_pretrain_updates)
+    frozen = make_sac(frozen_cfg, ctx.sac.obs_shape, ctx.sac.obs_dtype, ctx.sac.action_size)
+    train_cfg = _train_config(cfg.critic_train, cfg.critic_pretrain_updates)
+    init = frozen.init_from(jax.random.PRNGKey(cfg.seed + 4), actor_params=actor_params)
+
+    def train():
+        return run(
+            train_cfg,
+            ctx.train_env,
+            ctx.env_params,
+            frozen,
+            key=jax.random.PRNGKey(cfg.seed + 4),
+            run_dir=ctx.run_dir / "critic",
+            resume=True,
+            init_state=init,
+            progress=ctx.progress,
+        )
+
+    state, history = _timed(ctx, "critic_pretrain", train)
+    losses = [r.get("train/critic_loss") for r in history.records]
+    losses = [x for x in losses if x is not None]
+    if losses:
+        ctx.log(f"[4/6] critic pretraining: TD loss {losses[0]:.3f} -> {losses[-1]:.3f}")
+    params = {"critic": state.agent.critic_params, "target": state.agent.target_critic_params}
+    write_bytes(path, flax.serialization.to_bytes(params))
+    write_json(ctx.run_dir / "critic_history.json", history.records)
+    return params["critic"], params["target"]
+
+
+def double_init(ctx: Context, actor_params: Any, critic_params: Any, target_params: Any):
+    """The ASAP-RL start: both pretrained networks, fresh optimisers, α back to its initial
+    value (as the original's double initialisation)."""
+    return ctx.sac.init_from(
+        jax.random.PRNGKey(ctx.config.seed + 5),
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=target_params,
+    )
+
+
+def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl"):
+    """Stage 5: SAC over skills from ``init_state``, ``num_seeds`` seeds in one vmap."""
+    cfg = ctx.config
+    seeds = [cfg.seed + 100 + i for i in range(cfg.num_seeds)]
+
+    def train():
+        return run(
+            cfg.train,
+            ctx.train_env,
+            ctx.env_params,
+            ctx.sac,
+            seeds=seeds,
+            run_dir=ctx.run_dir / name,
+            resume=True,
+            init_state=init_state,
+            progress=ctx.progress,
+        )
+
+    state, history = _timed(ctx, name, train)
+    ctx.log(
+        f"[5/6] {name}: {len(history.records)} chunks, "
+        f"{history.records[-1]['env_steps'] if history.records else 0:,} skill steps per seed"
+    )
+    return state, history
+
+
+# ---------------------------------------------------------------------------------- evaluation
+
+
+def evaluate_episodes(
+    skill_env: SkillEnv,
+    env_params: Any,
+    policy_fn: Callable,
+    key: jax.Array,
+    num_episodes: int,
+    max_decisions: int,
+) -> dict[str, np.ndarray]:
+    """Per-episode results of ``num_episodes`` fresh episodes (vmapped, one jitted scan).
+
+    Episodes that have not ended after ``max_decisions`` skills count as they stand.
+
+    Returns:
+        Host arrays (num_episodes,): ``return``, every env metric, and ``decisions``.
+    """
+    return jax.device_get(
+        _evaluate(skill_env, env_params, policy_fn, key, num_episodes, max_decisions)
+    )
+
+
+def _evaluate(skill_env, env_params, policy_fn, key, num_episodes, max_decisions):
+    reset_key, run_key = jax.random.split(key)
+    obs, state = jax.vmap(skill_env.reset, in_axes=(0, None))(
+        jax.random.split(reset_key, num_episodes), env_params
+    )
+
+    def body(carry, k):
+        obs, state, total, count = carry
+        act_key, step_key = jax.random.split(k)
+        active = ~state.done
+        obs, state, reward, *_ = jax.vmap(skill_env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(step_key, num_episodes), state, policy_fn(obs, act_key), env_params
+        )
+        return (obs, state, total + reward, count + active), None
+
+    zeros = jnp.zeros((num_episodes,))
+    (_, state, total, count), _ = jax.lax.scan(
+        body, (obs, state, zeros, zeros), jax.random.split(run_key, max_decisions)
+    )
+    out = {"return": total, "decisions": count}
+    out.update(jax.vmap(skill_env.env.metrics)(state))
+    return out
+
+
+_evaluate = jax.jit(_evaluate, static_argnums=(0, 2, 4, 5))
+
+
+def record_episode(
+    skill_env: SkillEnv, env_params: Any, policy_fn: Callable, key: jax.Array, max_decisions: int
+) -> list[np.ndarray]:
+    """RGB frames of one episode, one per skill, with the planned skill drawn (paper Fig. 6)."""
+    from envs.render import render_rgb
+
+    @jax.jit
+    def rollout(key):
+        reset_key, run_key = jax.random.split(key)
+        obs, state = skill_env.reset(reset_key, env_params)
+
+        def body(carry, k):
+            obs, state = carry
+            act_key, step_key = jax.random.split(k)
+            action = policy_fn(obs[None], act_key)[0]
+            plan, _ = skill_env.plan(state, action)
+            nxt_obs, nxt, *_ = skill_env.step(step_key, state, action, env_params)
+            return (nxt_obs, nxt), (state, plan)
+
+        _, (states, plans) = jax.lax.scan(
+            body, (obs, state), jax.random.split(run_key, max_decisions)
+        )
+        return states, plans
+
+    states, plans = rollout(key)
+    draw = jax.jit(lambda s, p: render_rgb(skill_env.config, s, trajectory=p))
+    frames = []
+    done = np.asarray(states.done)
+    for i in range(max_decisions):
+        scene = jax.tree_util.tree_map(lambda x, i=i: x[i], states)
+        frames.append(np.asarray(draw(scene, plans[i])))
+        if done[i]:
+            break
+    return frames
+
+
+def stage_evaluate(ctx: Context, actor_params: Any, history: Any, name: str = "asap_rl") -> dict:
+    """Stage 6: held-out evaluation, summary.json, learning curves and a GIF."""
+    cfg = ctx.config
+    per_seed = []
+    key = jax.random.PRNGKey(cfg.seed + 10_000)  # seeds no training stage uses
+
+    def evaluate_all():
+        for s in range(cfg.num_seeds):
+            params = jax.tree_util.tree_map(lambda x, s=s: x[s], actor_params)
+            per_seed.append(
+                evaluate_episodes(
+                    ctx.skill_env,
+                    ctx.env_params,
+                    policy(ctx.sac, params, True),
+                    jax.random.fold_in(key, s),
+                    cfg.eval_episodes,
+                    cfg.eval_max_decisions,
+                )
+            )
+
+    _timed(ctx, "evaluate", evaluate_all)
+    summary = summarise(per_seed)
+    summary.update(
+        preset=cfg.preset,
+        method=name,
+        eval_episodes_per_seed=cfg.eval_episodes,
+        num_seeds=cfg.num_seeds,
+        wall_clock_s={**ctx.timings, "total": sum(ctx.timings.values())},
+    )
+    for extra in ("recovery_stats.json",):
+        p = ctx.run_dir / extra
+        if p.exists():
+            summary[extra.removesuffix(".json")] = json.loads(p.read_text())
+    write_json(ctx.run_dir / "summary.json", summary)
+    if history is not None:
+        plot_learning_curves(
+            {name: history.records}, ctx.run_dir / "learning_curves.png", horizon=cfg.horizon
+        )
+    for g in range(cfg.gif_episodes):
+        params = jax.tree_util.tree_map(lambda x: x[0], actor_params)
+        frames = record_episode(
+            ctx.skill_env,
+            ctx.env_params,
+            policy(ctx.sac, params, True),
+            jax.random.fold_in(key, 1000 + g),
+            cfg.eval_max_decisions,
+        )
+        from envs.render import write_episode_gif
+
+        write_episode_gif(frames, ctx.run_dir / f"episode_{g}.gif", fps=4)
+    return summary
+
+
+SUMMARY_NAMES = {
+    "return": "episode_reward",
+    "success": "success_rate",
+    "road_completion": "road_completion",
+    "collision": "collision_rate",
+    "passed_cars": "passed_cars_per_episode",
+    "timeout": "timeout_rate",
+    "mean_speed": "mean_speed_mps",
+}
+
+
+def summarise(per_seed: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+    """Mean and std over all evaluation episodes of all seeds, plus per-seed means."""
+    out: dict[str, Any] = {"metrics": {}, "per_seed": []}
+    for key, name in SUMMARY_NAMES.items():
+        values = np.concatenate([np.asarray(r[key], np.float64) for r in per_seed])
+        seed_means = [float(np.mean(r[key])) for r in per_seed]
+        out["metrics"][name] = {
+            "mean": float(values.mean()),
+            "std": float(values.std()),
+            "std_over_seeds": float(np.std(seed_means)),
+        }
+    for r in per_seed:
+        out["per_seed"].append({name: float(np.mean(r[k])) for k, name in SUMMARY_NAMES.items()})
+    return out
+
+
+def plot_learning_curves(
+    runs: dict[str, list[dict[str, Any]]],
+    path: Path,
+    *,
+    horizon: int = 1,
+    title: str | None = None,
+) -> None:
+    """Eval metrics against simulation steps, mean ± std over seeds (paper Figs. 5, 7, 8).
+
+    Args:
+        runs: method name → history records (``asap_jax.train.History.records``).
+        path: PNG to write.
+        horizon: simulation steps per decision of each run (a dict per method, or one int).
+        title: figure title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 3.4))
+    for name, records in runs.items():
+        h = horizon[name] if isinstance(horizon, dict) else horizon
+        rows = [r for r in records if r.get("eval/return_mean") is not None]
+        if not rows:
+            continue
+        steps = np.asarray([r["env_steps"] for r in rows], np.float64) * h
+        for ax, metric in zip(axes, METRICS, strict=True):
+            key = "eval/return_mean" if metric == "return" else f"eval/{metric}"
+            vals = np.asarray([np.atleast_1d(np.asarray(r.get(key), np.float64)) for r in rows])
+            mean, std = np.nanmean(vals, axis=1), np.nanstd(vals, axis=1)
+            (line,) = ax.plot(steps, mean, label=name)
+            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    for ax, metric in zip(axes, METRICS, strict=True):
+        ax.set_title(METRIC_TITLES[metric])
+        ax.set_xlabel("simulation steps (per seed)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def run_pipeline(ctx: Context) -> dict[str, Any]:
+    """Stages 1–6 (Algorithm 1) with caching; returns the summary."""
+    demos = stage_demos(ctx)
+    data = stage_recovery(ctx, demos)
+    actor = stage_actor(ctx, demos, data)
+    critic, target = stage_critic(ctx, actor)
+    state, history = stage_rl(ctx, double_init(ctx, actor, critic, target))
+    return stage_evaluate(ctx, state.agent.actor_params, history)
