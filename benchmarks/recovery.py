@@ -27,10 +27,20 @@ same run are the result.
 
 from __future__ import annotations
 
+import os
+
+# XLA's CPU backend runs one vmapped program on one thread; exposing every core as a device and
+# sharding the batch over them is how one jitted program uses the whole machine. Must happen
+# before JAX is imported; an explicit XLA_FLAGS setting wins.
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    ).strip()
+
 import argparse
 import json
 import math
-import os
 import platform
 import time
 from typing import Any
@@ -38,6 +48,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from scipy import optimize
 
 from asap_jax import skills
@@ -274,6 +285,19 @@ def slsqp_paper(
 # Measurement helpers.
 
 
+def _shard_batch(*arrays: np.ndarray) -> tuple[int, list[jax.Array]]:
+    """Pads the leading axis to a multiple of the device count and shards it over devices."""
+    devices = jax.devices()
+    n = arrays[0].shape[0]
+    padded = -(-n // len(devices)) * len(devices)
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    out = []
+    for a in arrays:
+        a = np.concatenate([a, np.repeat(a[-1:], padded - n, axis=0)]) if padded > n else a
+        out.append(jax.device_put(jnp.asarray(a), sharding))
+    return n, out
+
+
 def _timed(fn, *args, repeats: int) -> tuple[Any, float, float]:
     """(result, first-call seconds incl. compile, best of ``repeats`` later calls)."""
     start = time.perf_counter()
@@ -403,6 +427,7 @@ def main(argv: list[str] | None = None) -> dict:
             "cpu_count": os.cpu_count(),
             "jax": jax.__version__,
             "backend": jax.default_backend(),
+            "devices": len(jax.devices()),
         },
         "num_segments": len(source),
         "sources": {k: len(parts[k]["segments"]) for k in names},
@@ -413,10 +438,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     # 2. Paper semantics: JAX on everything, SLSQP on the subset.
     recover_batch = skills.make_recovery(space, config)
-    out, compile_s, run_s = _timed(
-        recover_batch, data["segments"], data["v0"], data["a0"], rec_key, repeats=args.repeats
-    )
-    jax_err = np.asarray(out.error)
+    _, sharded = _shard_batch(data["segments"], data["v0"], data["a0"])
+    out, compile_s, run_s = _timed(recover_batch, *sharded, rec_key, repeats=args.repeats)
+    jax_err = np.asarray(out.error)[: len(source)]
     slsqp_theta, slsqp_s = slsqp_paper(space, config, sub)
     slsqp_err = _paper_position_error(space, slsqp_theta, sub)
     paper_res = {
@@ -455,10 +479,13 @@ def main(argv: list[str] | None = None) -> dict:
     ).astype(np.float32)
     ref_source = np.concatenate([source[~off], source[off]])
     ref_recover = skills.make_reference_recovery(config)
-    (ref_params, ref_cost), compile_s, run_s = _timed(
-        ref_recover, windows, None, rec_key, repeats=args.repeats
+    _, (windows_sh,) = _shard_batch(windows)
+    # v0=None: re-derived from each window as in the original.
+    (ref_params, _), compile_s, run_s = _timed(
+        ref_recover, windows_sh, None, rec_key, repeats=args.repeats
     )
-    ref_pos, ref_l1 = _reference_errors(np.asarray(ref_params), windows)
+    ref_params = np.asarray(ref_params)[: len(windows)]
+    ref_pos, ref_l1 = _reference_errors(ref_params, windows)
     sub_ref = np.sort(
         rng.choice(len(windows), size=min(args.slsqp_subset, len(windows)), replace=False)
     )

@@ -6,22 +6,29 @@ every segment × start pair is solved at once inside one jitted, vmapped XLA pro
 1. **Starts.** A closed-form start (linear least squares: the speed cubic is linear in (v_e, a_e)
    given (v0, a0), and the path cubic is linear in its two free coefficients given the demo's
    x coordinates), a grid over (y_e, φ_e, v_e) and uniform random starts, all in the unit box.
-2. **Adam** (optax) on every start in an unconstrained space u = tanh(z), so bounds hold by
-   construction.
+2. **Adam** (optax, when ``adam_steps`` > 0) on every start in an unconstrained space
+   u = tanh(z), so bounds hold by construction; otherwise the starts are only ranked by loss.
 3. **Levenberg–Marquardt** on the ``num_refine`` best starts, in the unit box with projection
    onto it (a projected step can land exactly on a bound, which the tanh space only reaches
    asymptotically), then the lowest loss wins.
 
-Measured on generator round trips and noisy lane changes (B = 512, T = 10, 2 CPU cores): LM from
-the closed-form start reaches the loss floor in ~5 iterations, while Adam alone needs hundreds
-of steps to get below 1 cm; a short Adam phase over the grid is what rescues the few segments
-whose closed-form start lands in the wrong basin (clamped speed profiles, steep lateral paths).
-The defaults below are the cheapest setting with no measurable loss of accuracy against longer
-schedules.
+Measured on 1,000 segments each of generator round trips, noisy synthetic lane changes and
+highway traffic tracks (T = 10, float32, 2 shared CPU cores):
 
-Both semantics use the same machinery through a residual function r(u): the loss is Σ r².
-For the reference semantics the original's L1 cost is made smooth by the Charbonnier residual
-ρ = (e² + ε²)^(1/4), whose square sums to Σ sqrt(e² + ε²) ≈ Σ |e|; the true L1 cost is reported.
+* LM from the closed-form start reaches the loss floor in 4–6 iterations (exact round trips to
+  ~1e-6 m). Adam alone is far slower to converge: 100 steps over all starts still leave a
+  0.25 mm median round-trip error and run ~30× slower than the whole default pipeline.
+* Adam before LM (30 steps on all 21 starts) changes the mean position error by < 0.1 mm on the
+  lane changes and traffic tracks at ~15× the cost, so ``adam_steps`` defaults to 0: the
+  starts are ranked by their loss and only the ``num_refine`` best go to LM. Two refined starts
+  instead of one lower the lane-change mean error by ~0.5 mm.
+* Reference semantics: plain LM on the Charbonnier residuals stalls (mean L1 cost 1.6 on exact
+  round trips); IRLS weights make LM converge (mean L1 cost 0.002, median 3e-5).
+
+Both semantics share this machinery through an objective of residuals e(u). The paper loss is
+Σ e². For the reference semantics the original's non-smooth L1 cost is smoothed to
+Σ sqrt(g² + ε²) over its terms g (per-point position norm, |Δv|, |Δyaw_deg|) and minimised by
+iteratively reweighted LM (weights 1/sqrt(g² + ε²)); the true L1 cost is what is reported.
 """
 
 from __future__ import annotations

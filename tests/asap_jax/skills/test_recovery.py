@@ -82,12 +82,15 @@ def test_recovered_parameters_respect_the_bounds(recovered):
     )
 
 
-def test_positions_only_segments_are_recovered(generated):
+def test_positions_only_segments_are_recovered_with_an_adam_phase(generated):
     _, v0, a0, traj = generated
+    # This program is compiled anyway (two columns), so it also exercises the Adam phase.
+    config = skills.RecoveryConfig(adam_steps=10)
     result = skills.recover(
-        SPACE, traj[:BATCH, :, :2], v0[:BATCH], a0[:BATCH], key=jax.random.key(1)
+        SPACE, traj[:BATCH, :, :2], v0[:BATCH], a0[:BATCH], key=jax.random.key(1), config=config
     )
     assert np.median(np.asarray(result.error)) < 0.01
+    assert (np.abs(np.asarray(result.action)) <= 1.0).all()
 
 
 def test_single_example_recovery_has_unbatched_shapes(generated):
