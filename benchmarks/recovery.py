@@ -434,6 +434,9 @@ def main(argv: list[str] | None = None) -> dict:
         "traffic_note": traffic_note,
         "slsqp_subset": len(subset),
         "config": {k: getattr(config, k) for k in config.__dataclass_fields__},
+        "reference_config": {
+            k: getattr(skills.recovery.REFERENCE_CONFIG, k) for k in config.__dataclass_fields__
+        },
     }
 
     # 2. Paper semantics: JAX on everything, SLSQP on the subset.
@@ -478,7 +481,7 @@ def main(argv: list[str] | None = None) -> dict:
         [ref_gen, to_reference_windows(data["segments"][off], data["v0"][off])]
     ).astype(np.float32)
     ref_source = np.concatenate([source[~off], source[off]])
-    ref_recover = skills.make_reference_recovery(config)
+    ref_recover = skills.make_reference_recovery()
     _, (windows_sh,) = _shard_batch(windows)
     # v0=None: re-derived from each window as in the original.
     (ref_params, _), compile_s, run_s = _timed(

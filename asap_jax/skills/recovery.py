@@ -22,6 +22,10 @@ highway traffic tracks (T = 10, float32, 2 shared CPU cores):
   lane changes and traffic tracks at ~15× the cost, so ``adam_steps`` defaults to 0: the
   starts are ranked by their loss and only the ``num_refine`` best go to LM. Two refined starts
   instead of one lower the lane-change mean error by ~0.5 mm.
+* Reusing each Jacobian for two LM iterations (``lm_jacobian_every=2``) leaves the paper-
+  semantics errors unchanged (lane changes: 5.19 vs 5.20 cm mean) and saves about a third of
+  the time. On the reference semantics it raised the mean round-trip L1 cost from 0.002 to
+  0.006, so :data:`REFERENCE_CONFIG` keeps one Jacobian per iteration and 8 iterations.
 * Reference semantics: plain LM on the Charbonnier residuals stalls (mean L1 cost 1.6 on exact
   round trips); IRLS weights make LM converge (mean L1 cost 0.002, median 3e-5).
 
@@ -48,6 +52,7 @@ from jax.typing import ArrayLike
 from asap_jax.skills import paper, reference
 
 __all__ = [
+    "REFERENCE_CONFIG",
     "RecoveryConfig",
     "RecoveryResult",
     "make_recovery",
@@ -79,6 +84,8 @@ class RecoveryConfig:
         num_refine: best starts (after Adam) refined by Levenberg–Marquardt.
         lm_steps: Levenberg–Marquardt iterations.
         lm_damping: initial Marquardt damping λ (relative to diag(JᵀJ)).
+        lm_jacobian_every: LM iterations per Jacobian evaluation (>= 1); ``lm_steps`` is
+            rounded up to a multiple of it.
         heading_weight_m_per_rad: paper loss, weight of the heading residual (1 rad ≙ this many m).
         speed_weight_s: paper loss, weight of the speed residual (1 m/s ≙ this many m).
         l1_smoothing: ε of the Charbonnier smoothing of the reference L1 cost.
@@ -94,6 +101,7 @@ class RecoveryConfig:
     num_refine: int = 2
     lm_steps: int = 6
     lm_damping: float = 1e-3
+    lm_jacobian_every: int = 2
     heading_weight_m_per_rad: float = 1.0
     speed_weight_s: float = 0.1
     l1_smoothing: float = 1e-3
@@ -110,6 +118,10 @@ class RecoveryConfig:
         for name, value in counts.items():
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
                 raise ValueError(f"RecoveryConfig.{name} must be an int >= 0, got {value!r}.")
+        if self.lm_jacobian_every < 1:
+            raise ValueError(
+                f"RecoveryConfig.lm_jacobian_every must be >= 1, got {self.lm_jacobian_every}."
+            )
         if self.num_starts < 1:
             raise ValueError(
                 "RecoveryConfig has no starts: enable analytic_start or give a grid "
@@ -142,6 +154,11 @@ class RecoveryConfig:
     def num_starts(self) -> int:
         """Total starts per segment."""
         return int(self.analytic_start) + self.num_grid + self.num_random_starts
+
+
+# Defaults of the reference-semantics recovery: its lat/yaw are only weakly identifiable from
+# the executed third of the 30-m path, so it gets a fresh Jacobian every LM iteration.
+REFERENCE_CONFIG = RecoveryConfig(lm_steps=8, lm_jacobian_every=1)
 
 
 class RecoveryResult(NamedTuple):
@@ -205,15 +222,19 @@ class _Objective(NamedTuple):
 
 
 def _levenberg_marquardt(
-    objective: _Objective, u0: jax.Array, steps: int, damping: float
+    objective: _Objective, u0: jax.Array, steps: int, damping: float, jacobian_every: int = 1
 ) -> tuple[jax.Array, jax.Array]:
-    """Projected (IRLS-)Levenberg–Marquardt in the unit box for one start: returns (u, loss)."""
-    e0 = objective.residual(u0)
+    """Projected (IRLS-)Levenberg–Marquardt in the unit box for one start: returns (u, loss).
 
-    def body(_, carry):
+    The Jacobian is recomputed every ``jacobian_every`` iterations and reused in between (the
+    chord / Shamanskii variant): a forward-mode Jacobian costs ~5 residual evaluations here.
+    """
+    e0 = objective.residual(u0)
+    eye = 1e-9 * jnp.eye(u0.shape[0], dtype=u0.dtype)
+
+    def step(jac_raw, carry):
         u, e, loss, lam = carry
-        jac = jax.jacfwd(objective.residual)(u)  # (R, P)
-        r = e
+        jac, r = jac_raw, e
         if objective.weights is not None:
             sqrt_w = jnp.sqrt(objective.weights(e))
             jac, r = jac * sqrt_w[:, None], e * sqrt_w
@@ -226,7 +247,7 @@ def _levenberg_marquardt(
         grad = jac.T @ r
         # Marquardt's scaling by diag(JᵀJ) makes λ unit-free; the small identity term keeps
         # the system definite when a parameter has no effect (e.g. y_e when standing still).
-        system = jtj + lam * jnp.diag(jnp.diag(jtj)) + 1e-9 * jnp.eye(u.shape[0], dtype=u.dtype)
+        system = jtj + lam * jnp.diag(jnp.diag(jtj)) + eye
         u_new = jnp.clip(u - _spd_solve(system, grad), -1.0, 1.0)
         e_new = objective.residual(u_new)
         loss_new = objective.loss(e_new)
@@ -237,8 +258,13 @@ def _levenberg_marquardt(
         lam = jnp.where(better, lam * 0.3, lam * 10.0)
         return u, e, loss, lam
 
+    def outer(_, carry):
+        jac_raw = jax.jacfwd(objective.residual)(carry[0])  # (R, P)
+        return jax.lax.fori_loop(0, jacobian_every, lambda _, c: step(jac_raw, c), carry)
+
     init = (u0, e0, objective.loss(e0), jnp.asarray(damping, u0.dtype))
-    u, _, loss, _ = jax.lax.fori_loop(0, steps, body, init)
+    num_outer = -(-steps // jacobian_every)
+    u, _, loss, _ = jax.lax.fori_loop(0, num_outer, outer, init)
     return u, loss
 
 
@@ -280,7 +306,9 @@ def _multistart_minimise(
     losses = jnp.where(jnp.isfinite(losses), losses, jnp.inf)
     _, top = jax.lax.top_k(-losses, config.num_refine)
     refined, refined_loss = jax.vmap(
-        lambda u: _levenberg_marquardt(objective, u, config.lm_steps, config.lm_damping)
+        lambda u: _levenberg_marquardt(
+            objective, u, config.lm_steps, config.lm_damping, config.lm_jacobian_every
+        )
     )(candidates[top])
     best = jnp.argmin(refined_loss)
     return refined[best], refined_loss[best]
@@ -628,15 +656,20 @@ def _reference_recover_one(
     return params, cost
 
 
-@functools.lru_cache(maxsize=32)
 def make_reference_recovery(
-    config: RecoveryConfig = RecoveryConfig(),
+    config: RecoveryConfig | None = None,
 ) -> Callable[[ArrayLike, ArrayLike | None, jax.Array], tuple[jax.Array, jax.Array]]:
     """Returns ``recover_batch(windows, v0, key) -> (params, cost)``, jitted once per shape.
 
     ``windows`` is (N, horizon + 1, 4); ``v0=None`` re-derives the start speeds from the windows
     as the original does, in a separate small program, so both forms share one compiled solver.
+    ``config=None`` means :data:`REFERENCE_CONFIG`. Memoised per config.
     """
+    return _make_reference_recovery(REFERENCE_CONFIG if config is None else config)
+
+
+@functools.lru_cache(maxsize=32)
+def _make_reference_recovery(config: RecoveryConfig):
 
     @jax.jit
     def solve(windows, v0, key):
@@ -667,7 +700,7 @@ def recover_reference(
     v0: ArrayLike | None = None,
     *,
     key: jax.Array | None = None,
-    config: RecoveryConfig = RecoveryConfig(),
+    config: RecoveryConfig | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Recovers reference-semantics parameters (the original's SLSQP problem, batched).
 
@@ -680,7 +713,7 @@ def recover_reference(
         v0: (N,) start speeds in m/s, or None to re-derive them as the original does,
             clip(sqrt(w[0, 2]² + w[0, 3]²), 0.1, 9.9).
         key: PRNG key for the random starts (default: key 0).
-        config: recovery settings.
+        config: recovery settings (None: :data:`REFERENCE_CONFIG`).
 
     Returns:
         params (N, 3) [lat_m, yaw_deg, v1 (m/s)], with v1 clipped by ``dynamic_constraint`` as

@@ -183,7 +183,8 @@ def recover(
         v0: (N,) start speeds in m/s, or None to re-derive them as the original does,
             clip(sqrt(w[0, 2]² + w[0, 3]²), 0.1, 9.9).
         key: PRNG key for the random starts (default: key 0).
-        config: a :class:`asap_jax.skills.recovery.RecoveryConfig` (default settings if None).
+        config: a :class:`asap_jax.skills.recovery.RecoveryConfig` (None: the reference
+            defaults, ``asap_jax.skills.recovery.REFERENCE_CONFIG``).
 
     Returns:
         params (N, 3) [lat_m, yaw_deg, v1 (m/s)]; cost (N,) the true L1 cost.
@@ -191,6 +192,4 @@ def recover(
     # Imported here because the recovery module builds on this one.
     from asap_jax.skills import recovery
 
-    if config is None:
-        config = recovery.RecoveryConfig()
     return recovery.recover_reference(windows, v0, key=key, config=config)

@@ -207,6 +207,7 @@ def test_reference_recovery_reports_the_true_l1_cost_with_derived_v0(reference_c
         ({"num_refine": 0}, "num_refine"),
         ({"num_grid_lateral": -1}, "num_grid_lateral"),
         ({"lm_steps": 2.5}, "lm_steps"),
+        ({"lm_jacobian_every": 0}, "lm_jacobian_every"),
         ({"adam_learning_rate": 0.0}, "adam_learning_rate"),
         ({"speed_weight_s": -1.0}, "speed_weight_s"),
         (
