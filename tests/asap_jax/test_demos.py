@@ -1,0 +1,111 @@
+"""Demonstration collection, files (round trip and rejection of bad files) and segments."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from asap_jax import demos as demos_lib
+from asap_jax.experts import RuleExpertConfig
+
+TINY = dict(num_blocks=0, first_block_m=80.0, spawn_range_m=60.0, max_vehicles=16)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    env, params = envs.make("highway", **TINY)
+    demos = demos_lib.collect_rule_expert(
+        env, params, jax.random.PRNGKey(0), num_episodes=3, horizon=5, max_steps=200
+    )
+    return env, params, demos
+
+
+def test_rule_expert_drives_the_tiny_road_to_the_end(tiny):
+    _, _, demos = tiny
+    assert demos.states.shape == (3, 201, 5)
+    assert demos.success.all()
+    x_end = demos.states[np.arange(3), demos.lengths - 1, 0]
+    assert np.all(x_end > 80.0 - 5.0 - 1.0)
+    # Controls are the clipped expert actions while the episode runs, NaN afterwards.
+    inside = np.arange(200)[None, :] < (demos.lengths - 1)[:, None]
+    assert np.all(np.abs(demos.controls[inside]) <= 1.0)
+    assert np.all(np.isnan(demos.controls[~inside]))
+
+
+def test_expert_perturbation_diversifies_episodes():
+    env, params = envs.make("highway", **TINY)
+    a = demos_lib.collect_rule_expert(
+        env,
+        params,
+        jax.random.PRNGKey(0),
+        num_episodes=1,
+        horizon=5,
+        max_steps=50,
+        expert=RuleExpertConfig(noise_std=0.0),
+    )
+    b = demos_lib.collect_rule_expert(
+        env,
+        params,
+        jax.random.PRNGKey(0),
+        num_episodes=1,
+        horizon=5,
+        max_steps=50,
+        expert=RuleExpertConfig(noise_std=0.2),
+    )
+    assert not np.allclose(a.controls[0, :40], b.controls[0, :40])
+
+
+def test_file_round_trip(tiny, tmp_path):
+    env, params, demos = tiny
+    path = demos_lib.save(demos, tmp_path / "d.npz")
+    loaded = demos_lib.load(path, env.reset_state(jax.random.PRNGKey(0), params))
+    np.testing.assert_array_equal(loaded.states, demos.states)
+    np.testing.assert_array_equal(loaded.lengths, demos.lengths)
+    np.testing.assert_array_equal(loaded.success, demos.success)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(loaded.scenes),
+        jax.tree_util.tree_leaves(demos.scenes),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+    assert loaded.horizon == 5 and loaded.metadata["expert"] == "rule"
+
+
+def test_bad_files_are_rejected_with_clear_errors(tiny, tmp_path):
+    env, params, demos = tiny
+    template = env.reset_state(jax.random.PRNGKey(0), params)
+    with pytest.raises(demos_lib.DemoFileError, match="does not exist"):
+        demos_lib.load(tmp_path / "missing.npz", template)
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not a zip file")
+    with pytest.raises(demos_lib.DemoFileError, match="not a readable"):
+        demos_lib.load(garbage, template)
+    path = demos_lib.save(demos, tmp_path / "d.npz")
+    with np.load(path) as f:
+        data = {k: f[k] for k in f.files}
+    meta = json.loads(str(data["metadata"]))
+    meta["format_version"] = 99
+    np.savez(tmp_path / "v99.npz", **{**data, "metadata": np.asarray(json.dumps(meta))})
+    with pytest.raises(demos_lib.DemoFileError, match="format version 99"):
+        demos_lib.load(tmp_path / "v99.npz", template)
+    np.savez(tmp_path / "short.npz", **{**data, "controls": data["controls"][:, :-1]})
+    with pytest.raises(demos_lib.DemoFileError, match="controls must be"):
+        demos_lib.load(tmp_path / "short.npz", template)
+    other_env, other_params = envs.make("highway", **{**TINY, "max_vehicles": 20})
+    with pytest.raises(demos_lib.DemoFileError, match="vehicle slots"):
+        demos_lib.load(path, other_env.reset_state(jax.random.PRNGKey(0), other_params))
+
+
+def test_segments_cut_each_episode_into_horizon_windows(tiny):
+    _, _, demos = tiny
+    seg = demos_lib.segments(demos)
+    assert len(seg["episode"]) == demos.num_segments()
+    assert seg["world"].shape[1:] == (6, 5)
+    first = seg["world"][0]
+    np.testing.assert_array_equal(first, demos.states[0, :6])
+    # The scene of segment k starts where its world states start.
+    k = 3
+    e, i = seg["episode"][k], seg["index"][k]
+    np.testing.assert_allclose(demos.scenes.ego.x[e, i], seg["world"][k, 0, 0])
