@@ -41,7 +41,7 @@ __all__ = [
 ]
 
 # Three-point Gauss–Legendre rule on [0, 1]: exact for polynomials up to degree 5, which keeps
-# the arc length of a gentle cubic accurate to ~1e-9 m with a few dozen intervals.
+# the tabulated arc length accurate to well below a micrometre with 16 intervals.
 _GL_NODES = np.array([0.5 - math.sqrt(0.15), 0.5, 0.5 + math.sqrt(0.15)])
 _GL_WEIGHTS = np.array([5.0 / 18.0, 8.0 / 18.0, 5.0 / 18.0])
 
@@ -49,8 +49,8 @@ _GL_WEIGHTS = np.array([5.0 / 18.0, 8.0 / 18.0, 5.0 / 18.0])
 def _cumsum(values: jax.Array) -> jax.Array:
     """Cumulative sum of a short vector as a product with a constant triangular matrix.
 
-    For the few dozen entries used here this is one small dot, which XLA compiles and runs far
-    faster (especially under vmap and inside Jacobians) than a generic scan.
+    For the few dozen entries used here this is one small fused multiply-and-reduce, which XLA
+    compiles and runs faster (especially under vmap and inside Jacobians) than a generic scan.
     """
     n = values.shape[-1]
     return jnp.sum(values[:, None] * jnp.asarray(np.triu(np.ones((n, n))), values.dtype), axis=0)
@@ -81,7 +81,8 @@ class SkillSpace:
         accel_range_mps2: (low, high) of the end acceleration a_e in m/s².
         max_speed_mps: v_max, the executed speed is clamped to [0, v_max] m/s.
         min_path_length_m: floor of the path endpoint x_e in m (see module docstring).
-        num_path_samples: intervals used to tabulate the arc length of the path cubic.
+        num_path_samples: intervals used to tabulate the arc length of the path cubic (16
+            places every state within ~2e-5 m of the exact arc-length projection).
         num_speed_substeps: Simpson panels per simulation step for the distance integral.
     """
 
@@ -299,7 +300,7 @@ def generate(space: SkillSpace, theta: ArrayLike, v0: ArrayLike, a0: ArrayLike) 
     arc = jnp.concatenate([jnp.zeros((1,), dtype), _cumsum(seg_len)])  # (n + 1,) m
 
     # 4. invert the arc length: pick the interval, interpolate, then one Newton step on the
-    # exact arc length inside the interval (quadratic convergence keeps it at ~1e-7 m).
+    # exact arc length inside the interval (quadratic convergence: ~2e-5 m with 16 intervals).
     idx = jnp.sum(arc[None, 1:-1] < distance[:, None], axis=1)  # (T,) in [0, n - 1]
     arc_lo = arc[idx]
     frac = jnp.clip((distance - arc_lo) / seg_len[idx], 0.0, 1.0)
