@@ -127,7 +127,9 @@ def bench_updates(sac, batch_size: int, num_updates: int) -> dict[str, Any]:
 
 
 def bench_collection(env, env_params, sac, num_envs: int, steps: int) -> dict[str, Any]:
-    capacity = num_envs * steps + 1
+    # Room for the warm-up chunk and the timed one, so the replay never reaches
+    # min_replay_size and no update ever runs.
+    capacity = 2 * num_envs * steps + 1
     config = TrainConfig(
         num_chunks=1,
         iterations_per_chunk=steps,
@@ -148,6 +150,7 @@ def bench_collection(env, env_params, sac, num_envs: int, steps: int) -> dict[st
     state, metrics = compiled(state)
     jax.block_until_ready((state, metrics))
     seconds = time.perf_counter() - t0
+    assert float(metrics["train/updates"]) == 0, "collection benchmark ran gradient updates"
     return {
         "collect_compile_s": compile_s,
         "env_steps_per_s": num_envs * steps / seconds,

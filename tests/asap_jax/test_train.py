@@ -99,7 +99,7 @@ def test_vmapped_seeds_are_deterministic_and_key_sensitive():
     assert history.records[-1]["env_steps"] == 2 * 20 * 2
 
 
-def test_updates_wait_for_min_replay_size_and_random_warmup_is_uniform():
+def test_updates_wait_for_min_replay_size_and_warmup_actions_ignore_the_actor():
     env = PointMass()
     config = TrainConfig(
         num_chunks=1,
@@ -113,8 +113,8 @@ def test_updates_wait_for_min_replay_size_and_random_warmup_is_uniform():
     )
     sac = make_sac(SACConfig(hidden_sizes=(8,)), (2,), jnp.float32, 2)
     trainer = make_train(config, env, env.default_params, sac)
-    iteration = jax.jit(trainer.iteration)
-    ts = jax.jit(trainer.init)(jax.random.key(0))
+    iteration, init = jax.jit(trainer.iteration), jax.jit(trainer.init)
+    ts = init(jax.random.key(0))
     sizes, updates = [], []
     for _ in range(3):
         ts, metrics = iteration(ts)
@@ -126,8 +126,8 @@ def test_updates_wait_for_min_replay_size_and_random_warmup_is_uniform():
 
     # Slots 0..3 come from env steps 0..3 (< random_steps): uniform actions that do not depend
     # on the actor. Slots 4..7 come from the actor.
-    ts_a = jax.jit(trainer.init)(jax.random.key(0))
-    ts_b = ts_a.replace(agent=jax.jit(sac.init)(jax.random.key(99)))
+    ts_a = init(jax.random.key(0))
+    ts_b = ts_a.replace(agent=init(jax.random.key(99)).agent)
     for _ in range(2):
         ts_a, _ = iteration(ts_a)
         ts_b, _ = iteration(ts_b)
@@ -184,8 +184,8 @@ def test_compact_replay_trains_exactly_like_storing_observations():
     assert compact_trainer.replay.bytes_per_item * 30 < full_trainer.replay.bytes_per_item
 
     key = jax.random.key(3)
-    full, _ = jax.jit(full_trainer.chunk)(full_trainer.init(key))
-    small, _ = jax.jit(compact_trainer.chunk)(compact_trainer.init(key))
+    full, _ = jax.jit(lambda k: full_trainer.chunk(full_trainer.init(k)))(key)
+    small, _ = jax.jit(lambda k: compact_trainer.chunk(compact_trainer.init(k)))(key)
     assert small.replay.data.obs.shape == (64, 2)  # scenes, not images
     filled = int(small.replay.size)
     assert filled == 4 * 3 * 2
