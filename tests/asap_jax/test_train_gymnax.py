@@ -41,11 +41,13 @@ def test_sac_trains_on_gymnax_pendulum_through_the_adapter():
         env.observation_dtype,
         env.action_size,
     )
-    # 2 chunks × 110 iterations × 2 envs: every env finishes its first 200-step episode.
+    # 25 iterations × 8 decisions: each of the 2 envs finishes exactly one 200-step episode.
     config = TrainConfig(
-        num_chunks=2,
-        iterations_per_chunk=110,
+        num_chunks=1,
+        iterations_per_chunk=25,
         num_envs=2,
+        rollout_steps=8,
+        updates_per_iteration=4,
         batch_size=32,
         replay_capacity=2000,
         min_replay_size=64,
@@ -54,9 +56,9 @@ def test_sac_trains_on_gymnax_pendulum_through_the_adapter():
     )
     _, history = run(config, env, env.default_params, sac, key=jax.random.key(0), progress=False)
     last = history.records[-1]
-    assert last["env_steps"] == 2 * 110 * 2
+    assert last["env_steps"] == 25 * 8 * 2
     assert last["train/episodes"] == 2 and last["train/episode_length"] == 200
-    assert last["train/updates"] == 110
+    assert last["train/updates"] == 4 * (25 - 3)  # updates start once 64 transitions are in
     assert last["eval/completed"] == 1.0 and last["eval/length_mean"] == 200
     for name in ("critic_loss", "actor_loss", "alpha", "q_mean", "episode_return"):
         assert np.isfinite(last[f"train/{name}"]), name

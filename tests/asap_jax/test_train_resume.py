@@ -19,7 +19,7 @@ from tests.asap_jax.agents.toy_env import MAX_STEPS, PointMass
 
 CONFIG = TrainConfig(
     num_chunks=4,
-    iterations_per_chunk=15,
+    iterations_per_chunk=10,
     num_envs=2,
     batch_size=16,
     replay_capacity=500,

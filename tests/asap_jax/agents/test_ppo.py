@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from asap_jax.agents import networks
 from asap_jax.agents.ppo import PPOBatch, PPOConfig, compute_gae, make_ppo
 
 
@@ -51,24 +54,27 @@ def test_gae_with_lambda_one_and_no_dones_is_the_discounted_return_minus_value()
     np.testing.assert_allclose(adv[0, 0], 1 + 0.5 + 0.25 + 0.125 + 0.0625 * 10, rtol=1e-6)
 
 
-def _ppo_and_batch(**overrides):
-    ppo = make_ppo(
-        PPOConfig(minibatch_size=8, hidden_sizes=(8,), **overrides), (3,), jnp.float32, 2
-    )
+def _make(**overrides):
+    config = PPOConfig(**{"minibatch_size": 8, "hidden_sizes": (8,), **overrides})
+    return make_ppo(config, (3,), jnp.float32, 2)
+
+
+@functools.cache
+def _state_and_batch():
+    """A fresh PPO state and a 16-step rollout batch; networks are shared by every config."""
+    ppo = _make()
     state = jax.jit(ppo.init)(jax.random.key(0))
     obs = jax.random.normal(jax.random.key(1), (16, 3))
-    _, raw, logp, value = ppo.sample(state.params, obs, jax.random.key(2))
+    _, raw, logp, value = jax.jit(ppo.sample)(state.params, obs, jax.random.key(2))
     adv = jax.random.normal(jax.random.key(3), (16,))
-    return ppo, state, PPOBatch(obs, raw, logp, value, adv, value + adv)
+    return state, PPOBatch(obs, raw, logp, value, adv, value + adv)
 
 
 def test_first_update_sees_ratio_one_and_updates_the_params():
-    ppo, state, batch = _ppo_and_batch(num_epochs=1)
+    state, batch = _state_and_batch()
     # With one minibatch, the first step evaluates the loss at the rollout policy: ratio = 1.
-    ppo1 = make_ppo(
-        PPOConfig(minibatch_size=16, num_epochs=1, hidden_sizes=(8,)), (3,), jnp.float32, 2
-    )
-    new_state, metrics = jax.jit(ppo1.update)(state, batch, jax.random.key(4))
+    ppo = _make(minibatch_size=16, num_epochs=1)
+    new_state, metrics = jax.jit(ppo.update)(state, batch, jax.random.key(4))
     np.testing.assert_allclose(metrics["approx_kl"], 0.0, atol=1e-7)
     np.testing.assert_allclose(metrics["clip_fraction"], 0.0)
     assert int(new_state.num_updates) == 1
@@ -77,22 +83,28 @@ def test_first_update_sees_ratio_one_and_updates_the_params():
 
 
 def test_update_runs_epochs_times_minibatches_steps():
-    ppo, state, batch = _ppo_and_batch(num_epochs=3)
-    new_state, _ = jax.jit(ppo.update)(state, batch, jax.random.key(4))
+    state, batch = _state_and_batch()
+    new_state, _ = jax.jit(_make(num_epochs=3).update)(state, batch, jax.random.key(4))
     assert int(new_state.num_updates) == 3 * 2
 
 
-def test_clip_squash_keeps_actions_in_range_and_deterministic_is_the_mean():
-    ppo, state, batch = _ppo_and_batch(action_squash="clip")
-    actions = ppo.act(state.params, batch.obs * 100, jax.random.key(0), False)
+def test_clip_squash_keeps_actions_in_range_and_deterministic_is_the_clipped_mean():
+    state, batch = _state_and_batch()
+    ppo = _make(action_squash="clip")
+    obs = batch.obs * 100
+    actions = ppo.act(state.params, obs, jax.random.key(0), False)
     assert float(jnp.max(jnp.abs(actions))) <= 1.0
+    mu, _ = networks.Actor(2, "mlp", (8,)).apply(state.params["actor"], obs)
+    np.testing.assert_allclose(
+        ppo.act(state.params, obs, jax.random.key(0), True), jnp.clip(mu, -1, 1), rtol=1e-6
+    )
 
 
 def test_rollout_not_divisible_by_minibatch_is_an_error():
-    ppo, state, batch = _ppo_and_batch()
+    state, batch = _state_and_batch()
     odd = jax.tree.map(lambda x: x[:12], batch)
     with pytest.raises(ValueError, match="not divisible"):
-        jax.jit(ppo.update)(state, odd, jax.random.key(0))
+        jax.eval_shape(_make().update, state, odd, jax.random.key(0))
 
 
 @pytest.mark.parametrize(

@@ -235,7 +235,10 @@ def test_init_from_rejects_params_of_another_network():
     other = make_sac(SACConfig(hidden_sizes=(3,)), (OBS_DIM + 1,), jnp.float32, ACTION_SIZE)
     other_params = jax.eval_shape(other.init, jax.random.key(0)).actor_params
     with pytest.raises(ValueError, match=r"actor_params.*shape"):
-        _tiny_sac().raw.init_from(jax.random.key(0), actor_params=other_params)
+        # Raised while tracing, so an abstract evaluation suffices.
+        jax.eval_shape(
+            lambda: _tiny_sac().raw.init_from(jax.random.key(0), actor_params=other_params)
+        )
 
 
 def test_log_prob_helpers_agree_with_the_tanh_gaussian_formula():
