@@ -109,3 +109,26 @@ def test_segments_cut_each_episode_into_horizon_windows(tiny):
     k = 3
     e, i = seg["episode"][k], seg["index"][k]
     np.testing.assert_allclose(demos.scenes.ego.x[e, i], seg["world"][k, 0, 0])
+
+
+def test_skill_agent_demonstrations_record_every_simulation_step():
+    from asap_jax.skill_env import SkillEnv
+
+    env, params = envs.make("highway", **TINY)
+    senv = SkillEnv(env, skill="paper", horizon=5)
+
+    def slow_straight(obs, key):
+        del key
+        return np.tile(np.array([0.0, 0.0, -0.2, 0.0], np.float32), (obs.shape[0], 1))
+
+    demos = demos_lib.collect_skill_agent(
+        senv, params, jax.random.PRNGKey(0), slow_straight, num_episodes=2, max_decisions=6
+    )
+    assert demos.states.shape == (2, 31, 5) and demos.horizon == 5
+    assert np.all(np.isnan(demos.controls))
+    assert demos.scenes.ego.x.shape == (2, 6)
+    # Consecutive recorded positions advance along the road while the episode runs.
+    inside = demos.states[0, : demos.lengths[0]]
+    assert np.all(np.diff(inside[:, 0]) >= -1e-4)
+    # The scene at each skill start is the recorded state at that step.
+    np.testing.assert_allclose(demos.scenes.ego.x[0, 1], demos.states[0, 5, 0], atol=1e-5)
