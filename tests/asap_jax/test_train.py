@@ -258,3 +258,35 @@ def test_run_needs_exactly_one_of_key_and_seeds():
     sac = make_sac(SACConfig(hidden_sizes=(8,)), (2,), jnp.float32, 2)
     with pytest.raises(ValueError, match="exactly one"):
         run(TrainConfig(), env, env.default_params, sac, progress=False)
+
+
+def test_run_starts_from_a_given_agent_state_and_critic_pretraining_keeps_the_actor():
+    env = PointMass()
+    sac = make_sac(SACConfig(hidden_sizes=(8,), freeze_actor_updates=10**6), (2,), jnp.float32, 2)
+    pretrained = jax.jit(sac.init)(jax.random.key(42))
+    init_state = jax.jit(sac.init_from)(jax.random.key(0), actor_params=pretrained.actor_params)
+    config = TrainConfig(
+        num_chunks=1,
+        iterations_per_chunk=10,
+        num_envs=2,
+        batch_size=8,
+        replay_capacity=100,
+        min_replay_size=8,
+        eval_every_chunks=0,
+    )
+    state, history = run(
+        config,
+        env,
+        env.default_params,
+        sac,
+        key=jax.random.key(1),
+        init_state=init_state,
+        progress=False,
+    )
+    jax.tree.map(np.testing.assert_array_equal, state.agent.actor_params, pretrained.actor_params)
+    assert float(state.agent.log_alpha) == float(init_state.log_alpha)
+    assert int(state.agent.num_updates) == history.records[-1]["train/updates"] > 0
+    assert history.records[-1]["train/actor_frozen"] == 1.0
+    assert not np.allclose(
+        jax.tree.leaves(state.agent.critic_params)[0], jax.tree.leaves(init_state.critic_params)[0]
+    )
