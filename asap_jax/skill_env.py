@@ -218,3 +218,17 @@ def make_skill_env(
 
     env, params = envs.make("highway", **overrides)
     return SkillEnv(env, skill=skill, horizon=horizon), params
+
+
+SKILL_GYM_ID = "asap_jax/HighwaySkill-v0"
+
+
+def register_gym() -> None:
+    """Register ``asap_jax/HighwaySkill-v0`` with Gymnasium (paper skills, vector observation).
+
+    ``gymnasium.make(SKILL_GYM_ID, skill=..., horizon=..., **env_overrides)`` then builds a
+    ``SkillEnv`` through ``make_skill_env``.
+    """
+    from envs.gym_adapter import register_env
+
+    register_env(SKILL_GYM_ID, "asap_jax.skill_env:make_skill_env", skill="paper", horizon=10)

@@ -108,3 +108,22 @@ def test_bad_skill_env_arguments_are_rejected(base):
     _, state = senv.reset(jax.random.PRNGKey(0), params)
     with pytest.raises(ValueError, match=r"shape \(4,\)"):
         senv.step(jax.random.PRNGKey(0), state, jnp.zeros(3), params)
+
+
+def test_skill_env_passes_the_gymnasium_checker():
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+
+    from asap_jax.skill_env import SKILL_GYM_ID, register_gym
+
+    register_gym()
+    env = gymnasium.make(
+        SKILL_GYM_ID, num_blocks=0, spawn_range_m=60.0, max_vehicles=16, render_mode="rgb_array"
+    )
+    check_env(env.unwrapped)
+    obs, _ = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(np.zeros(4, np.float32))
+    assert env.action_space.shape == (4,) and np.isfinite(reward)
+    assert info["trajectory"].shape == (10, 2)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[-1] == 3
