@@ -113,8 +113,9 @@ def preset(name: str) -> PipelineConfig:
 
     ``smoke``: seconds per stage, for tests and CI (tiny road, few vehicles, tiny budgets).
     ``cpu``: the whole pipeline on a 2-core CPU in well under an hour: vector observations and
-    an MLP (the BEV is rendered too slowly for SAC's update rate on a CPU, and its CNN trains
-    slowly there), a 3-block road (about 250 m, the first 200 m with dense traffic).
+    an MLP (SAC on the BEV is compute-bound on a CPU: about 1 update/s), a 3-block road (about
+    250 m, the first 200 m with dense traffic), the time limit as a terminal (as the original;
+    the vector observation carries the remaining time), 512 perturbed rule-expert episodes.
     ``paper``: the paper's setting, meant for a GPU: 200 × 200 × 5 BEV, the paper's networks, the
     original's 10-block highway, batch 128, 3 seeds.
     """
@@ -157,8 +158,9 @@ def preset(name: str) -> PipelineConfig:
         return PipelineConfig(
             preset="cpu",
             num_seeds=3,
-            env=dict(num_blocks=3),
-            demo_episodes=128,
+            env=dict(num_blocks=3, timeout_is_terminal=True),
+            demo_episodes=512,
+            rule_expert=RuleExpertConfig(noise_std=0.2),
             demo_max_steps=1000,
             actor_pretrain=ActorPretrainConfig(epochs=60),
             critic_pretrain_updates=4000,
@@ -172,7 +174,7 @@ def preset(name: str) -> PipelineConfig:
             ),
             sac=SACConfig(hidden_sizes=(256, 256)),
             train=TrainConfig(
-                num_chunks=20,
+                num_chunks=30,
                 iterations_per_chunk=250,
                 num_envs=16,
                 updates_per_iteration=4,

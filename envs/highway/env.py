@@ -38,7 +38,7 @@ from envs.road import Road
 
 METRIC_NAMES = ("success", "road_completion", "collision", "passed_cars", "timeout", "mean_speed")
 REWARD_TERMS = ("progress", "destination", "crash", "out_of_road", "pass_car", "timeout")
-EGO_FEATURES = 6
+EGO_FEATURES = 7
 VEHICLE_FEATURES = 5
 
 
@@ -367,13 +367,15 @@ class HighwayEnv:
 
 
 def vector_observation(config: HighwayConfig, state: EnvState) -> jax.Array:
-    """Compact vector observation, float32 of length 6 + 5 K.
+    """Compact vector observation, float32 of length 7 + 5 K.
 
     Ego features: speed / v_max, heading relative to the road (rad), lateral offset from the
-    current lane centre / lane width, distances to the right and left road edges / 10 m, and the
-    remaining fraction of the road. Then the K = ``num_nearest`` nearest valid vehicles within
-    ``perception_range_m``, nearest first, each [present, dx / R, dy / R, relative heading (rad),
-    speed / v_max] in the ego frame (x ahead, y left, R the perception range); absent slots are 0.
+    current lane centre / lane width, distances to the right and left road edges / 10 m, the
+    remaining fraction of the road and the remaining fraction of the time limit (so that a time
+    limit treated as terminal keeps the observation Markov). Then the K = ``num_nearest``
+    nearest valid vehicles within ``perception_range_m``, nearest first, each [present, dx / R,
+    dy / R, relative heading (rad), speed / v_max] in the ego frame (x ahead, y left, R the
+    perception range); absent slots are 0.
     """
     road, ego, traffic = state.road, state.ego, state.traffic
     s, d = road_lib.to_frenet(road, jnp.stack([ego.x, ego.y]))
@@ -388,6 +390,7 @@ def vector_observation(config: HighwayConfig, state: EnvState) -> jax.Array:
             (d - right) / 10.0,
             (left - d) / 10.0,
             jnp.clip((road.length - s) / road.length, 0.0, 1.0),
+            1.0 - state.step / jnp.maximum(state.time_limit, 1),
         ]
     )
     dx, dy = traffic.x - ego.x, traffic.y - ego.y
