@@ -18,6 +18,7 @@ environment contract is `asap_jax.types.Environment`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import signal
 import threading
@@ -753,13 +754,23 @@ _MAX_CACHED_PROGRAMS = 4
 
 
 def _programs(
-    train_config, env, env_params, agent, compact, eval_env, eval_env_params, multi, num_seeds
+    train_config,
+    env,
+    env_params,
+    agent,
+    compact,
+    eval_env,
+    eval_env_params,
+    multi,
+    num_seeds,
+    compiler_options,
 ) -> _Programs:
     refs = (env, env_params, agent, compact, eval_env, eval_env_params)
     cache_key = (
         dataclasses.replace(train_config, num_chunks=1),
         multi,
         num_seeds,
+        tuple(sorted((compiler_options or {}).items())),
         *(id(r) for r in refs),
     )
     if cache_key in _PROGRAMS:
@@ -778,16 +789,17 @@ def _programs(
             train_config.eval_max_steps,
         )
 
+    jit = functools.partial(jax.jit, compiler_options=compiler_options)
     if multi:
-        init_fn = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
-        chunk_fn = jax.jit(jax.vmap(trainer.chunk), donate_argnums=0)
-        eval_fn = jax.jit(jax.vmap(eval_one))
-        fold = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
+        init_fn = jit(jax.vmap(trainer.init, in_axes=(0, None)))
+        chunk_fn = jit(jax.vmap(trainer.chunk), donate_argnums=0)
+        eval_fn = jit(jax.vmap(eval_one))
+        fold = jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
     else:
-        init_fn = jax.jit(trainer.init)
-        chunk_fn = jax.jit(trainer.chunk, donate_argnums=0)
-        eval_fn = jax.jit(eval_one)
-        fold = jax.jit(jax.random.fold_in)
+        init_fn = jit(trainer.init)
+        chunk_fn = jit(trainer.chunk, donate_argnums=0)
+        eval_fn = jit(eval_one)
+        fold = jit(jax.random.fold_in)
     programs = _Programs(trainer, init_fn, chunk_fn, eval_fn, fold, refs, {})
     _PROGRAMS[cache_key] = programs
     while len(_PROGRAMS) > _MAX_CACHED_PROGRAMS:
@@ -812,6 +824,7 @@ def run(
     progress: bool = True,
     tensorboard: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    compiler_options: dict[str, Any] | None = None,
 ) -> tuple[TrainState, History]:
     """Trains for `train_config.num_chunks` chunks with logging, evaluation and checkpoints.
 
@@ -832,6 +845,9 @@ def run(
         progress: show a rich progress bar.
         tensorboard: write tensorboard event files (when run_dir is set).
         callback: called with each chunk's record after logging (e.g. for live plots).
+        compiler_options: XLA options for every jitted function, e.g.
+            `{"xla_backend_optimization_level": 0}` trades run speed for a ~2× faster CPU
+            compile (smoke runs, tests).
 
     Returns:
         (final TrainState, History).
@@ -854,7 +870,16 @@ def run(
             )
         ckpt.check_config(latest, config_dict)
     programs = _programs(
-        train_config, env, env_params, agent, compact, eval_env, eval_env_params, multi, num_seeds
+        train_config,
+        env,
+        env_params,
+        agent,
+        compact,
+        eval_env,
+        eval_env_params,
+        multi,
+        num_seeds,
+        compiler_options,
     )
     trainer = programs.trainer
     keys = jnp.stack([jax.random.key(int(s)) for s in seeds]) if multi else key

@@ -10,7 +10,7 @@ import pytest
 from asap_jax.agents.ppo import PPOConfig, make_ppo
 from asap_jax.agents.sac import SACConfig, make_sac
 from asap_jax.train import CompactReplay, TrainConfig, evaluate, make_train, run
-from tests.asap_jax.agents.toy_env import MAX_STEPS, PointMass, render
+from tests.asap_jax.agents.toy_env import FAST_COMPILE, MAX_STEPS, PointMass, fast_jit, render
 
 RANDOM_POLICY_RETURN = -15.0  # uniform random actions on the point mass (≈ −15)
 SOLVED_RETURN = -4.5  # the optimal policy scores ≈ −3
@@ -66,7 +66,15 @@ def test_ppo_solves_the_point_mass_task():
         eval_episodes=32,
         eval_max_steps=MAX_STEPS + 5,
     )
-    _, history = run(config, env, env.default_params, ppo, key=jax.random.key(0), progress=False)
+    _, history = run(
+        config,
+        env,
+        env.default_params,
+        ppo,
+        key=jax.random.key(0),
+        progress=False,
+        compiler_options=FAST_COMPILE,
+    )
     last = history.records[-1]
     assert last["env_steps"] == 4 * 10 * 16 * 32
     assert last["train/updates"] == 10 * 4 * (16 * 32 // 128)
@@ -89,7 +97,15 @@ def test_vmapped_seeds_are_deterministic_and_key_sensitive():
         eval_max_steps=MAX_STEPS,
     )
     sac = make_sac(SACConfig(hidden_sizes=(16,)), (2,), jnp.float32, 2)
-    state, history = run(config, env, env.default_params, sac, seeds=[0, 0, 1], progress=False)
+    state, history = run(
+        config,
+        env,
+        env.default_params,
+        sac,
+        seeds=[0, 0, 1],
+        progress=False,
+        compiler_options=FAST_COMPILE,
+    )
     assert state.env_steps.shape == (3,)
     for record in history.records:
         for name in ("train/critic_loss", "train/episode_return", "eval/return_mean"):
@@ -113,7 +129,7 @@ def test_updates_wait_for_min_replay_size_and_warmup_actions_ignore_the_actor():
     )
     sac = make_sac(SACConfig(hidden_sizes=(8,)), (2,), jnp.float32, 2)
     trainer = make_train(config, env, env.default_params, sac)
-    iteration, init = jax.jit(trainer.iteration), jax.jit(trainer.init)
+    iteration, init = fast_jit(trainer.iteration), fast_jit(trainer.init)
     ts = init(jax.random.key(0))
     sizes, updates = [], []
     for _ in range(3):
@@ -140,7 +156,7 @@ def test_evaluate_matches_a_hand_computed_zero_action_rollout():
     env = PointMass()
     key = jax.random.key(7)
     num = 64
-    results = jax.jit(
+    results = fast_jit(
         lambda k: evaluate(env, env.default_params, lambda o, _: jnp.zeros_like(o), k, num, 30)
     )(key)
     reset_key, _ = jax.random.split(key)
@@ -184,8 +200,8 @@ def test_compact_replay_trains_exactly_like_storing_observations():
     assert compact_trainer.replay.bytes_per_item * 30 < full_trainer.replay.bytes_per_item
 
     key = jax.random.key(3)
-    full, _ = jax.jit(lambda k: full_trainer.chunk(full_trainer.init(k)))(key)
-    small, _ = jax.jit(lambda k: compact_trainer.chunk(compact_trainer.init(k)))(key)
+    full, _ = fast_jit(lambda k: full_trainer.chunk(full_trainer.init(k)))(key)
+    small, _ = fast_jit(lambda k: compact_trainer.chunk(compact_trainer.init(k)))(key)
     assert small.replay.data.obs.shape == (64, 2)  # scenes, not images
     filled = int(small.replay.size)
     assert filled == 4 * 3 * 2
@@ -257,14 +273,21 @@ def test_run_needs_exactly_one_of_key_and_seeds():
     env = PointMass()
     sac = make_sac(SACConfig(hidden_sizes=(8,)), (2,), jnp.float32, 2)
     with pytest.raises(ValueError, match="exactly one"):
-        run(TrainConfig(), env, env.default_params, sac, progress=False)
+        run(
+            TrainConfig(),
+            env,
+            env.default_params,
+            sac,
+            progress=False,
+            compiler_options=FAST_COMPILE,
+        )
 
 
 def test_run_starts_from_a_given_agent_state_and_critic_pretraining_keeps_the_actor():
     env = PointMass()
     sac = make_sac(SACConfig(hidden_sizes=(8,), freeze_actor_updates=10**6), (2,), jnp.float32, 2)
-    pretrained = jax.jit(sac.init)(jax.random.key(42))
-    init_state = jax.jit(sac.init_from)(jax.random.key(0), actor_params=pretrained.actor_params)
+    pretrained = fast_jit(sac.init)(jax.random.key(42))
+    init_state = fast_jit(sac.init_from)(jax.random.key(0), actor_params=pretrained.actor_params)
     config = TrainConfig(
         num_chunks=1,
         iterations_per_chunk=10,
@@ -282,6 +305,7 @@ def test_run_starts_from_a_given_agent_state_and_critic_pretraining_keeps_the_ac
         key=jax.random.key(1),
         init_state=init_state,
         progress=False,
+        compiler_options=FAST_COMPILE,
     )
     jax.tree.map(np.testing.assert_array_equal, state.agent.actor_params, pretrained.actor_params)
     assert float(state.agent.log_alpha) == float(init_state.log_alpha)

@@ -11,6 +11,7 @@ from asap_jax.adapters import GymnaxAdapter
 from asap_jax.agents.sac import SACConfig, make_sac
 from asap_jax.train import TrainConfig, run
 from asap_jax.types import Environment
+from tests.asap_jax.agents.toy_env import FAST_COMPILE
 
 
 def test_adapter_rescales_actions_to_the_box_and_follows_the_contract():
@@ -54,7 +55,15 @@ def test_sac_trains_on_gymnax_pendulum_through_the_adapter():
         eval_episodes=2,
         eval_max_steps=200,
     )
-    _, history = run(config, env, env.default_params, sac, key=jax.random.key(0), progress=False)
+    _, history = run(
+        config,
+        env,
+        env.default_params,
+        sac,
+        key=jax.random.key(0),
+        progress=False,
+        compiler_options=FAST_COMPILE,
+    )
     last = history.records[-1]
     assert last["env_steps"] == 25 * 8 * 2
     assert last["train/episodes"] == 2 and last["train/episode_length"] == 200

@@ -15,7 +15,7 @@ from asap_jax import checkpoint as ckpt
 from asap_jax.agents.sac import SACConfig, make_sac
 from asap_jax.metrics_log import read_jsonl
 from asap_jax.train import TrainConfig, run
-from tests.asap_jax.agents.toy_env import MAX_STEPS, PointMass
+from tests.asap_jax.agents.toy_env import FAST_COMPILE, MAX_STEPS, PointMass
 
 CONFIG = TrainConfig(
     num_chunks=4,
@@ -46,7 +46,9 @@ def _as_numpy(state):
 def test_interrupted_and_resumed_run_equals_an_uninterrupted_run(tmp_path):
     env = PointMass()
     sac = make_sac(SACConfig(hidden_sizes=(16,)), (2,), jnp.float32, 2)
-    common = dict(key=jax.random.key(0), progress=False, tensorboard=False)
+    common = dict(
+        key=jax.random.key(0), progress=False, tensorboard=False, compiler_options=FAST_COMPILE
+    )
     full_state, full = run(CONFIG, env, env.default_params, sac, run_dir=tmp_path / "a", **common)
 
     def interrupt_after_chunk_2(record):

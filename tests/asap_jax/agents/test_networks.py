@@ -8,6 +8,7 @@ import numpy as np
 
 from asap_jax.agents import networks
 from asap_jax.agents.sac import SACConfig, make_sac
+from tests.asap_jax.agents.toy_env import fast_jit
 
 
 def test_paper_architecture_at_200x200x5_has_the_released_parameter_counts():
@@ -35,7 +36,7 @@ def test_each_critic_has_its_own_encoder():
 def test_uint8_inputs_are_scaled_to_unit_range_inside_the_network():
     actor = networks.Actor(2, "mlp", (8,))
     obs_u8 = jax.random.randint(jax.random.key(0), (3, 6), 0, 256).astype(jnp.uint8)
-    apply = jax.jit(lambda k, v: actor.apply(actor.init(k, obs_u8), v))
+    apply = fast_jit(lambda k, v: actor.apply(actor.init(k, obs_u8), v))
     mu_u8, _ = apply(jax.random.key(1), obs_u8)
     mu_f, _ = apply(jax.random.key(1), obs_u8.astype(jnp.float32) / 255.0)
     np.testing.assert_allclose(mu_u8, mu_f, rtol=1e-5, atol=1e-7)
@@ -69,7 +70,7 @@ def test_paper_actor_encoder_is_linear_and_critic_encoder_is_not():
 def test_log_std_is_clamped_and_heads_start_near_zero():
     actor = networks.Actor(3, "mlp", (16,))
     obs = jnp.ones((4, 5))
-    params = jax.jit(actor.init)(jax.random.key(0), obs)
+    params = fast_jit(actor.init)(jax.random.key(0), obs)
     mu, log_std = actor.apply(params, obs)
     assert float(jnp.max(jnp.abs(mu))) < 0.2
     big = jax.tree.map(lambda x: x * 1e4, params)

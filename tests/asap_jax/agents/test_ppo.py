@@ -11,6 +11,7 @@ import pytest
 
 from asap_jax.agents import networks
 from asap_jax.agents.ppo import PPOBatch, PPOConfig, compute_gae, make_ppo
+from tests.asap_jax.agents.toy_env import fast_jit
 
 
 def _numpy_gae(rewards, values, dones, last_value, gamma, lam):
@@ -63,9 +64,9 @@ def _make(**overrides):
 def _state_and_batch():
     """A fresh PPO state and a 16-step rollout batch; networks are shared by every config."""
     ppo = _make()
-    state = jax.jit(ppo.init)(jax.random.key(0))
+    state = fast_jit(ppo.init)(jax.random.key(0))
     obs = jax.random.normal(jax.random.key(1), (16, 3))
-    _, raw, logp, value = jax.jit(ppo.sample)(state.params, obs, jax.random.key(2))
+    _, raw, logp, value = fast_jit(ppo.sample)(state.params, obs, jax.random.key(2))
     adv = jax.random.normal(jax.random.key(3), (16,))
     return state, PPOBatch(obs, raw, logp, value, adv, value + adv)
 
@@ -74,7 +75,7 @@ def test_first_update_sees_ratio_one_and_updates_the_params():
     state, batch = _state_and_batch()
     # With one minibatch, the first step evaluates the loss at the rollout policy: ratio = 1.
     ppo = _make(minibatch_size=16, num_epochs=1)
-    new_state, metrics = jax.jit(ppo.update)(state, batch, jax.random.key(4))
+    new_state, metrics = fast_jit(ppo.update)(state, batch, jax.random.key(4))
     np.testing.assert_allclose(metrics["approx_kl"], 0.0, atol=1e-7)
     np.testing.assert_allclose(metrics["clip_fraction"], 0.0)
     assert int(new_state.num_updates) == 1
@@ -84,7 +85,7 @@ def test_first_update_sees_ratio_one_and_updates_the_params():
 
 def test_update_runs_epochs_times_minibatches_steps():
     state, batch = _state_and_batch()
-    new_state, _ = jax.jit(_make(num_epochs=3).update)(state, batch, jax.random.key(4))
+    new_state, _ = fast_jit(_make(num_epochs=3).update)(state, batch, jax.random.key(4))
     assert int(new_state.num_updates) == 3 * 2
 
 

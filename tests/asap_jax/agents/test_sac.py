@@ -19,6 +19,7 @@ from asap_jax.agents.sac import (
     tanh_log_prob,
 )
 from asap_jax.types import Transition
+from tests.asap_jax.agents.toy_env import fast_jit
 
 OBS_DIM, ACTION_SIZE, BATCH = 1, 1, 4
 REWARD = np.array([1.0, -0.5, 0.25, 0.0], np.float32)
@@ -30,9 +31,9 @@ class _Jitted:
 
     def __init__(self, sac):
         self.config, self.act, self.actor_distribution = sac.config, sac.act, sac.actor_distribution
-        self.init = jax.jit(sac.init)
-        self.init_from = jax.jit(sac.init_from)
-        self.update = jax.jit(sac.update)
+        self.init = fast_jit(sac.init)
+        self.init_from = fast_jit(sac.init_from)
+        self.update = fast_jit(sac.update)
         self.raw = sac
 
 

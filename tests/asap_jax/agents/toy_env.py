@@ -8,6 +8,8 @@ optimal one about −3.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -16,6 +18,11 @@ STEP_SIZE = 0.1
 GOAL_RADIUS = 0.1
 MAX_STEPS = 20
 IMAGE_SIZE = 16
+
+# Tests are dominated by XLA compile time on CPU; the lowest backend optimisation level compiles
+# ~2× faster and the tiny programs still run fast.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+fast_jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE)
 
 
 @struct.dataclass
