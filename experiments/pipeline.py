@@ -422,10 +422,24 @@ def double_init(ctx: Context, actor_params: Any, critic_params: Any, target_para
     )
 
 
-def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl"):
-    """Stage 5: SAC over skills from ``init_state``, ``num_seeds`` seeds in one vmap."""
+def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any, list[dict]]:
+    """Stage 5: SAC over skills from ``init_state``, ``num_seeds`` seeds in one vmap.
+
+    Returns:
+        ``(actor_params, history_records)``: the final actors (leading seed axis) and the
+        per-chunk records. A finished stage is cached in ``<name>/final.msgpack`` and
+        ``<name>/history.json``; an interrupted one resumes from its checkpoints.
+    """
     cfg = ctx.config
     seeds = [cfg.seed + 100 + i for i in range(cfg.num_seeds)]
+    final_path = ctx.run_dir / name / "final.msgpack"
+    history_path = ctx.run_dir / name / "history.json"
+    template = jax.vmap(lambda k: ctx.sac.init(k).actor_params)(
+        jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
+    )
+    if final_path.exists() and history_path.exists():
+        ctx.log(f"[5/6] {name}: cached {final_path.parent.name}/{final_path.name}")
+        return read_params(final_path, template), json.loads(history_path.read_text())
 
     def train():
         return run(
@@ -441,11 +455,15 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl"):
         )
 
     state, history = _timed(ctx, name, train)
+    if history.interrupted:
+        raise KeyboardInterrupt(f"{name} interrupted; rerun with --resume to continue")
     ctx.log(
         f"[5/6] {name}: {len(history.records)} chunks, "
         f"{history.records[-1]['env_steps'] if history.records else 0:,} skill steps per seed"
     )
-    return state, history
+    write_json(history_path, history.records)
+    write_bytes(final_path, flax.serialization.to_bytes(state.agent.actor_params))
+    return state.agent.actor_params, history.records
 
 
 # ---------------------------------------------------------------------------------- evaluation
@@ -534,9 +552,15 @@ def record_episode(
     return frames
 
 
-def stage_evaluate(ctx: Context, actor_params: Any, history: Any, name: str = "asap_rl") -> dict:
-    """Stage 6: held-out evaluation, summary.json, learning curves and a GIF."""
+def stage_evaluate(
+    ctx: Context, actor_params: Any, records: list[dict] | None, name: str = "asap_rl"
+) -> dict:
+    """Stage 6: held-out evaluation, summary.json, learning curves and a GIF (cached)."""
     cfg = ctx.config
+    summary_path = ctx.run_dir / "summary.json"
+    if summary_path.exists():
+        ctx.log("[6/6] evaluation: cached summary.json")
+        return json.loads(summary_path.read_text())
     per_seed = []
     key = jax.random.PRNGKey(cfg.seed + 10_000)  # seeds no training stage uses
 
@@ -567,10 +591,9 @@ def stage_evaluate(ctx: Context, actor_params: Any, history: Any, name: str = "a
         p = ctx.run_dir / extra
         if p.exists():
             summary[extra.removesuffix(".json")] = json.loads(p.read_text())
-    write_json(ctx.run_dir / "summary.json", summary)
-    if history is not None:
+    if records:
         plot_learning_curves(
-            {name: history.records}, ctx.run_dir / "learning_curves.png", horizon=cfg.horizon
+            {name: records}, ctx.run_dir / "learning_curves.png", horizon=cfg.horizon
         )
     for g in range(cfg.gif_episodes):
         params = jax.tree_util.tree_map(lambda x: x[0], actor_params)
@@ -584,6 +607,8 @@ def stage_evaluate(ctx: Context, actor_params: Any, history: Any, name: str = "a
         from envs.render import write_episode_gif
 
         write_episode_gif(frames, ctx.run_dir / f"episode_{g}.gif", fps=4)
+    # Written last: its presence marks the whole pipeline as finished.
+    write_json(summary_path, summary)
     return summary
 
 
@@ -667,5 +692,5 @@ def run_pipeline(ctx: Context) -> dict[str, Any]:
     data = stage_recovery(ctx, demos)
     actor = stage_actor(ctx, demos, data)
     critic, target = stage_critic(ctx, actor)
-    state, history = stage_rl(ctx, double_init(ctx, actor, critic, target))
-    return stage_evaluate(ctx, state.agent.actor_params, history)
+    actors, records = stage_rl(ctx, double_init(ctx, actor, critic, target))
+    return stage_evaluate(ctx, actors, records)

@@ -101,6 +101,8 @@ def test_resume_skips_finished_stages(smoke_run, capsys):
         "[2/6] recovery: cached",
         "[3/6] actor pretraining: cached",
         "[4/6] critic pretraining: cached",
+        "[5/6] asap_rl: cached",
+        "[6/6] evaluation: cached",
     ):
         assert stage in out
 
