@@ -1,0 +1,235 @@
+"""The comparison suites: budgets, every method on the smoke budget, the three-stage ranking."""
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import compare, report
+from experiments.presets import preset
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compile_cache(request, tmp_path_factory):
+    """A persistent XLA cache under .pytest_cache: the smoke runs compile about twenty programs,
+    which dominates their time; later sessions load them. Takes effect only when nothing was
+    compiled earlier in the process (this module run alone)."""
+    previous = jax.config.jax_compilation_cache_dir
+    cache = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
+    path = cache.mkdir("xla-compare") if cache else tmp_path_factory.mktemp("xla")
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    yield
+    jax.config.update("jax_compilation_cache_dir", previous)
+
+
+# ----------------------------------------------------------------------------- pure helpers
+
+
+def fake_metrics(reward, success, completion, collision, passed):
+    """Per-seed final metrics; every argument is (mean, half-spread) over three seeds."""
+    seeds = lambda m, d: [m - d, m, m + d]
+    return {
+        "return": seeds(*reward),
+        "success": seeds(*success),
+        "road_completion": seeds(*completion),
+        "collision": seeds(*collision),
+        "passed_cars": seeds(*passed),
+    }
+
+
+def test_clearly_better_needs_a_gap_above_the_sum_of_the_stds():
+    a, b = report.Stat(1.0, 0.1), report.Stat(0.7, 0.2)
+    assert not report.clearly_better(a, b, +1)  # gap 0.3 == 0.1 + 0.2: not clearly
+    assert report.clearly_better(report.Stat(1.01, 0.1), b, +1)
+    assert report.clearly_better(b, report.Stat(1.01, 0.1), -1)  # lower is better
+    assert not report.clearly_better(b, a, +1)
+
+
+def test_ranking_eliminates_at_stage_one_and_breaks_ties_at_stages_two_and_three():
+    per_seed = {
+        # Same reward band as B and C; wins stage 3 by colliding less.
+        "a": fake_metrics((10.0, 1.0), (0.8, 0.05), (0.9, 0.02), (0.1, 0.02), (2.0, 0.2)),
+        # Slightly higher mean reward than A, but collides clearly more: out at stage 3.
+        "b": fake_metrics((10.5, 1.0), (0.8, 0.05), (0.9, 0.02), (0.4, 0.02), (2.0, 0.2)),
+        # Reward ties with A and B; clearly lower success: out at stage 2.
+        "c": fake_metrics((10.2, 1.0), (0.3, 0.05), (0.9, 0.02), (0.1, 0.02), (2.0, 0.2)),
+        # Clearly lower reward: out at stage 1 although it passes many cars.
+        "d": fake_metrics((2.0, 0.5), (0.8, 0.05), (0.9, 0.02), (0.0, 0.0), (9.0, 0.2)),
+    }
+    ranking = report.rank(per_seed)
+    assert ranking.first_round.eliminated_at == {"a": None, "b": 3, "c": 2, "d": 1}
+    assert ranking.first_round.eliminated_by["d"] == ("a", "b", "c")
+    assert ranking.first_round.eliminated_by["b"] == ("a",)
+    assert ranking.order == ((1, "a"), (2, "b"), (3, "c"), (4, "d"))
+
+
+def test_a_trade_off_at_stage_three_is_a_tie():
+    per_seed = {
+        "safe": fake_metrics((10.0, 1.0), (0.8, 0.05), (0.9, 0.02), (0.1, 0.02), (1.0, 0.1)),
+        "bold": fake_metrics((10.0, 1.0), (0.8, 0.05), (0.9, 0.02), (0.4, 0.02), (3.0, 0.1)),
+    }
+    ranking = report.rank(per_seed)
+    assert ranking.first_round.survivors == ("safe", "bold")
+    assert ranking.rank_of("safe") == ranking.rank_of("bold") == 1
+
+
+def test_ranking_rejects_missing_metrics_and_non_finite_values():
+    with pytest.raises(ValueError, match="lacks the metrics"):
+        report.rank({"a": {"return": [1.0]}})
+    bad = fake_metrics((1.0, 0.0), (0.5, 0.0), (0.5, 0.0), (0.1, 0.0), (1.0, 0.0))
+    bad["success"] = [float("nan")] * 3
+    with pytest.raises(ValueError, match="finite"):
+        report.rank({"a": bad})
+
+
+def test_bad_suite_and_budget_names_give_clear_errors(capsys):
+    with pytest.raises(ValueError, match=r"unknown suite 'big'.*main"):
+        compare.suite_methods("big")
+    with pytest.raises(ValueError, match=r"unknown budget 'huge'.*smoke"):
+        compare.budget("huge")
+    with pytest.raises(SystemExit) as err:
+        compare.parse_args(["--suite", "main", "--budget", "huge"])
+    assert err.value.code == 2
+    assert "invalid choice: 'huge'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", compare.BUDGETS)
+def test_every_method_gets_the_same_simulation_steps_and_updates_per_chunk(name):
+    b = compare.budget(name)
+    assert b.pipeline.num_seeds == 3
+    assert b.pipeline.env == preset(name).env and b.pipeline.sac == preset(name).sac
+    sac_updates = b.pipeline.train.iterations_per_chunk * b.pipeline.train.updates_per_iteration
+    for method in compare.METHODS.values():
+        train = compare.method_train_config(b, method)
+        horizon = compare.method_horizon(b, method)
+        decisions = train.iterations_per_chunk * train.rollout_steps * train.num_envs
+        assert decisions * horizon == b.sim_steps_per_chunk, method.name
+        assert train.num_chunks == b.pipeline.train.num_chunks, method.name
+        # Evaluation episodes keep their simulated time.
+        assert train.eval_max_steps * horizon >= b.pipeline.train.eval_max_steps * b.base_horizon
+        if method.algo == "sac":
+            assert train.iterations_per_chunk * train.updates_per_iteration == sac_updates
+    ppo_train, ppo_cfg = compare.ppo_setup(b)
+    rollout = ppo_train.num_envs * ppo_train.rollout_steps
+    assert rollout % ppo_cfg.minibatch_size == 0
+
+
+def test_scaled_train_config_refuses_horizons_that_do_not_divide():
+    base = compare.budget("smoke").pipeline.train
+    with pytest.raises(ValueError, match="divide one another"):
+        compare.scaled_train_config(base, 10, 3)
+
+
+# ----------------------------------------------------------------------- smoke-budget runs
+
+
+def tiny_budget(**train_changes) -> compare.Budget:
+    """The smoke budget with one training chunk (a few iterations) and two final episodes;
+    updates start after 8 transitions so that one chunk of 16 skill decisions learns."""
+    b = compare.budget("smoke")
+    changes = dict(num_chunks=1, min_replay_size=8) | train_changes
+    train = dataclasses.replace(b.pipeline.train, **changes)
+    return dataclasses.replace(b, pipeline=b.pipeline.replace(train=train, eval_episodes=2))
+
+
+ALL_AT_T0 = [m for m in compare.METHODS.values() if m.horizon is None or m.action == "control"]
+
+
+@pytest.fixture(scope="module")
+def every_method(tmp_path_factory):
+    """Every method at the budget's T (and the control baselines) in one out dir."""
+    out_dir = tmp_path_factory.mktemp("compare")
+    lines = []
+    payload = compare.run_suite(
+        "main",
+        tiny_budget(),
+        out_dir,
+        methods=ALL_AT_T0,
+        progress=False,
+        log=lines.append,
+        commands=["python -m experiments.compare --suite main --budget smoke"],
+    )
+    return out_dir, payload, lines
+
+
+def test_every_method_trains_and_is_evaluated_on_equal_simulation_steps(every_method):
+    out_dir, payload, _ = every_method
+    methods = payload["methods"]
+    assert set(methods) == {m.name for m in ALL_AT_T0}
+    steps = {m: v["sim_steps_per_seed"] for m, v in methods.items()}
+    assert len(set(steps.values())) == 1, steps
+    assert methods["sac"]["decisions_per_seed"] == 10 * methods["asap_rl"]["decisions_per_seed"]
+    for name, v in methods.items():
+        for metric, values in v["final_per_seed"].items():
+            assert len(values) == 3 and np.all(np.isfinite(values)), (name, metric)
+        assert (out_dir / name / "final.json").is_file()
+        if name != "bc":
+            assert v["updates_per_seed"] > 0, name
+            assert any((out_dir / name / "checkpoints").iterdir()), name
+
+
+def test_priors_are_built_once_and_shared(every_method):
+    out_dir, _, lines = every_method
+    assert sum(line.startswith("priors for T=10") for line in lines) == 1
+    for name in ("demos.npz", "recovered.npz", "actor.msgpack", "critic.msgpack"):
+        assert (out_dir / "priors" / name).is_file(), name
+
+
+def test_bc_is_a_flat_curve_without_updates(every_method):
+    _, payload, _ = every_method
+    bc = payload["methods"]["bc"]
+    assert bc["updates_per_seed"] == 0
+    rewards = [r["eval/return_mean"] for r in bc["records"]]
+    assert rewards and all(r == rewards[0] for r in rewards)
+
+
+def test_the_suite_writes_plot_results_and_a_ranked_report(every_method):
+    out_dir, payload, _ = every_method
+    assert (out_dir / "curves.png").stat().st_size > 10_000
+    saved = json.loads((out_dir / "results.json").read_text())
+    assert saved["ranking"] == payload["ranking"]
+    assert sorted(r["method"] for r in saved["ranking"]) == sorted(payload["methods"])
+    text = (out_dir / "report.md").read_text()
+    for v in payload["methods"].values():
+        assert f"| {v['label']} |" in text
+    for needle in ("Stage 1", "clearly better", "simulation steps", "python -m experiments"):
+        assert needle in text, needle
+    assert saved["machine"]["cores"] >= 1
+
+
+def test_a_rerun_needs_resume_and_then_skips_finished_methods(every_method):
+    out_dir, payload, _ = every_method
+    with pytest.raises(compare.OutDirError, match="--resume"):
+        compare.run_suite("main", tiny_budget(), out_dir, methods=ALL_AT_T0, log=lambda _: None)
+    with pytest.raises(compare.OutDirError, match="other settings"):
+        compare.run_suite(
+            "main", tiny_budget(eval_episodes=3), out_dir, resume=True, log=lambda _: None
+        )
+    lines = []
+    again = compare.run_suite(
+        "main", tiny_budget(), out_dir, resume=True, methods=ALL_AT_T0, log=lines.append
+    )
+    assert sum("finished earlier" in line for line in lines) == len(ALL_AT_T0)
+    assert (
+        again["methods"]["asap_rl"]["final_per_seed"]
+        == (payload["methods"]["asap_rl"]["final_per_seed"])
+    )
+
+
+@pytest.mark.parametrize("horizon", [1, 5, 20])
+def test_skill_length_ablation_runs_with_its_own_priors(tmp_path, horizon):
+    method = compare.METHODS[f"asap_rl_t{horizon}"]
+    payload = compare.run_suite(
+        "skill_length",
+        tiny_budget(),
+        tmp_path,
+        methods=[method],
+        progress=False,
+        log=lambda _: None,
+    )
+    result = payload["methods"][method.name]
+    assert result["horizon"] == horizon
+    assert result["sim_steps_per_seed"] == compare.budget("smoke").sim_steps_per_chunk
+    assert (tmp_path / f"priors-T{horizon}" / "critic.msgpack").is_file()
