@@ -8,11 +8,15 @@ One skill is fixed by the start state (v0, a0) and four end-boundary parameters
    distance S(t) is the integral of the clamped speed (composite Simpson on a sub-grid aligned to
    the simulation steps, exact for the unclamped cubic), so it never decreases.
 2. **Path.** A cubic y(x) in the ego frame with y(0)=0, y'(0)=0, y(x_e)=y_e, y'(x_e)=tan φ_e.
-   The endpoint's longitudinal position is the farthest distance the vehicle reaches in the
-   window, ``x_e = max(S(T·dt), min_path_length_m)``. Because the arc length of the path up to
-   x_e is at least x_e ≥ S(T·dt), every travelled distance projects onto the cubic itself; the
-   floor keeps the cubic well defined when the vehicle stands still (v0 = v_e = 0). Beyond x_e
-   the path continues straight with heading φ_e, so projection can never run off the path.
+   The endpoint's longitudinal position is the farthest distance the vehicle can reach in the
+   window (the paper), ``x_e = max(S(T·dt), min_path_length_m)`` with the floor defaulting to
+   the reach at the speed limit, v_max·T·dt, so by default x_e = v_max·T·dt (10 m for a 1-s
+   skill). The path's geometry then does not shrink with the speed: a slow vehicle covers the
+   first S(T·dt) metres of the same gentle path instead of a steep cubic squeezed into a metre
+   (which would turn it sideways at walking pace). A smaller floor gives x_e = S(T·dt), the
+   endpoint at the distance actually travelled. Since the arc length up to x_e is at least
+   x_e ≥ S(T·dt), every travelled distance projects onto the cubic; beyond x_e the path
+   continues straight with heading φ_e, so projection can never run off the path.
 3. **Projection.** The distance S(t_k) is mapped to the point of the path at arc length
    S(t_k); the heading is the tangent angle there, speed and acceleration come from the profile.
 
@@ -80,7 +84,8 @@ class SkillSpace:
         speed_range_mps: (low, high) of the end speed v_e in m/s, inside [0, max_speed_mps].
         accel_range_mps2: (low, high) of the end acceleration a_e in m/s².
         max_speed_mps: v_max, the executed speed is clamped to [0, v_max] m/s.
-        min_path_length_m: floor of the path endpoint x_e in m (see module docstring).
+        min_path_length_m: floor of the path endpoint x_e in m; None (default) uses the reach at
+            the speed limit, max_speed_mps·horizon·dt (see module docstring).
         num_path_samples: intervals used to tabulate the arc length of the path cubic (16
             places every state within ~2e-5 m of the exact arc-length projection).
         num_speed_substeps: Simpson panels per simulation step for the distance integral.
@@ -93,7 +98,7 @@ class SkillSpace:
     speed_range_mps: tuple[float, float] = (0.0, 10.0)
     accel_range_mps2: tuple[float, float] = (-2.0, 2.0)
     max_speed_mps: float = 10.0
-    min_path_length_m: float = 1.0
+    min_path_length_m: float | None = None
     num_path_samples: int = 16
     num_speed_substeps: int = 2
 
@@ -121,6 +126,10 @@ class SkillSpace:
             raise ValueError(
                 f"SkillSpace.speed_range_mps {self.speed_range_mps!r} must lie inside "
                 f"[0, max_speed_mps={self.max_speed_mps}] m/s."
+            )
+        if self.min_path_length_m is None:
+            object.__setattr__(
+                self, "min_path_length_m", float(self.max_speed_mps * self.horizon * self.dt)
             )
         if not (math.isfinite(self.min_path_length_m) and self.min_path_length_m > 0):
             raise ValueError(

@@ -92,11 +92,19 @@ def test_path_meets_its_boundary_conditions():
     np.testing.assert_allclose(2 * c2 * x_e + 3 * c3 * x_e**2, math.tan(phi_e), rtol=1e-6)
 
 
+def test_default_path_ends_at_the_reach_of_the_speed_limit():
+    assert SPACE.min_path_length_m == pytest.approx(10.0)  # 10 m/s for 1 s
+    slow = np.asarray(skills.generate(SPACE, jnp.array([5.0, 0.0, 1.0, 0.0]), 1.0, 0.0))
+    # At 1 m/s the vehicle covers the first metre of a 10-m lane-change path: a gentle turn.
+    assert np.max(np.abs(slow[:, 2])) < math.radians(15.0)
+
+
 def test_trajectory_lies_on_the_path_at_the_travelled_arc_length():
+    space = skills.SkillSpace(min_path_length_m=1.0)  # x_e = S(T): the travelled distance
     with jax.enable_x64(True):
         theta = jnp.array([3.0, 0.4, 8.0, 1.0])
-        traj = np.asarray(jax.jit(skills.generate, static_argnums=0)(SPACE, theta, 6.0, 0.0))
-        _, _, dist = jax.jit(skills.speed_profile, static_argnums=0)(SPACE, 6.0, 0.0, 8.0, 1.0)
+        traj = np.asarray(jax.jit(skills.generate, static_argnums=0)(space, theta, 6.0, 0.0))
+        _, _, dist = jax.jit(skills.speed_profile, static_argnums=0)(space, 6.0, 0.0, 8.0, 1.0)
         x_e = float(dist[-1])
         c2, c3 = np.asarray(skills.path_coefficients(3.0, math.tan(0.4), x_e))
     np.testing.assert_allclose(traj[:, 1], c2 * traj[:, 0] ** 2 + c3 * traj[:, 0] ** 3, atol=1e-9)
