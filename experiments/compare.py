@@ -59,6 +59,8 @@ from experiments.pipeline import (
 from experiments.presets import PipelineConfig, preset
 
 BUDGETS = ("smoke", "cpu", "paper")
+# About half the CPU compile time for slower programs: for compile-bound smoke runs.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
 FINAL_METRICS = ("return", "success", "road_completion", "collision", "passed_cars")
 
 
@@ -397,9 +399,16 @@ class Arena:
     """
 
     def __init__(
-        self, b: Budget, out_dir: Path, *, progress: bool, log: Callable[[str], None]
+        self,
+        b: Budget,
+        out_dir: Path,
+        *,
+        progress: bool,
+        log: Callable[[str], None],
+        compiler_options: dict[str, Any] | None = None,
     ) -> None:
         self.budget, self.out_dir, self.progress, self.log = b, out_dir, progress, log
+        self.compiler_options = compiler_options
         self.env, self.env_params = envs.make("highway", **b.pipeline.env)
         self._cache: dict[Any, Any] = {}
 
@@ -460,7 +469,8 @@ class Arena:
             return evaluate(env, params, policy, key, num_episodes, max_steps)
 
         return self._get(
-            ("eval", id(env), id(act), num_episodes, max_steps), lambda: jax.jit(jax.vmap(one))
+            ("eval", id(env), id(act), num_episodes, max_steps),
+            lambda: jax.jit(jax.vmap(one), compiler_options=self.compiler_options),
         )
 
 
@@ -534,6 +544,7 @@ def run_method(b: Budget, method: Method, arena: Arena) -> dict[str, Any] | None
             resume=True,
             init_state=init_state,
             progress=arena.progress,
+            compiler_options=arena.compiler_options,
         )
         records, interrupted = history.records, history.interrupted
         stacked = agent.policy_params(state.agent)
@@ -642,7 +653,12 @@ def paper_claims(suite: str, results: dict, ranking: report.Ranking) -> list[dic
             and not _beats(results, "constant_sac", "asap_rl")
             and at["constant_sac"] in (2, 3),
             _gap(results, "asap_rl", "constant_sac", "return")
-            + f"; Constant-SAC eliminated at stage {at['constant_sac']}",
+            + "; Constant-SAC "
+            + (
+                "not eliminated"
+                if at["constant_sac"] is None
+                else f"eliminated at stage {at['constant_sac']}"
+            ),
         )
         claim(
             "Constant-SAC passes fewer cars than ASAP-RL",
@@ -744,23 +760,44 @@ def run_suite(
     log: Callable[[str], None] = print,
     commands: Sequence[str] = (),
     analysis: str | None = None,
+    compiler_options: dict[str, Any] | None = None,
 ) -> dict[str, Any] | None:
     """Run every method of ``suite`` (or ``methods``) and write plots, results and report.
 
-    Returns the ``results.json`` payload, or None if a method was interrupted.
+    Args:
+        suite: suite name (report title and the paper claims checked).
+        b: the budget.
+        out_dir: output folder.
+        resume: continue the comparison in ``out_dir``.
+        methods: run these instead of the suite's methods (no paper claims are checked).
+        progress: progress bars.
+        log: where progress lines go.
+        commands: command lines recorded in the report.
+        analysis: markdown for the report's "Analysis" section.
+        compiler_options: XLA options of the RL stages and evaluators (the smoke budget uses
+            ``FAST_COMPILE``: its runs are compile-bound).
+
+    Returns:
+        The ``results.json`` payload, or None if a method was interrupted.
     """
     out_dir = Path(out_dir)
     chosen = list(methods) if methods is not None else suite_methods(suite)
     open_out_dir(out_dir, suite, b, resume=resume)
     suite_start = time.perf_counter()
-    arena = Arena(b, out_dir, progress=progress, log=log)
+    arena = Arena(b, out_dir, progress=progress, log=log, compiler_options=compiler_options)
     results = {}
+    # The load average shows whether other jobs shared the cores (wall clocks then overstate
+    # the budget's cost); sampled after each method this session trains.
+    loads = []
     for method in chosen:
+        trained = not (out_dir / method.name / "final.json").exists()
         payload = run_method(b, method, arena)
         if payload is None:
             log(f"{method.name} interrupted; rerun with --resume to continue.")
             return None
         results[method.name] = payload
+        if trained:
+            loads.append(os.getloadavg()[0])
 
     shared = {}
     for h in sorted({method_horizon(b, m) for m in chosen if m.uses_priors}):
@@ -799,6 +836,10 @@ def run_suite(
         "commands": list(dict.fromkeys([*previous.get("commands", []), *commands])),
         "suite_wall_clock_s": suite_wall,
         "session_wall_clock_s": elapsed,
+        "max_load_average_1min": max(
+            [*loads, previous.get("max_load_average_1min") or 0.0], default=None
+        )
+        or None,
         "shared_wall_clock_s": shared,
         "ranking": [{"rank": r, "method": m} for r, m in ranking.order],
         "eliminated_at": ranking.first_round.eliminated_at,
@@ -889,6 +930,7 @@ def main(argv: list[str] | None = None) -> int:
             progress=not args.no_progress,
             commands=[command],
             analysis=analysis,
+            compiler_options=FAST_COMPILE if args.budget == "smoke" else None,
         )
     except OutDirError as err:
         print(f"error: {err}", file=sys.stderr)

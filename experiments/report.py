@@ -265,6 +265,19 @@ def stage_narrative(
     return "\n".join(lines)
 
 
+def _load_note(results: Mapping[str, Any], cores: int) -> str:
+    load = results.get("max_load_average_1min")
+    if load is None:
+        return ""
+    note = f" Highest 1-minute load average seen between methods: {load:.1f}"
+    if load > cores:
+        return note + (
+            " (above the core count: other jobs shared the cores, so the wall clocks overstate "
+            "the budget's cost on an idle machine)."
+        )
+    return note + "."
+
+
 def render_report(results: Mapping[str, Any], analysis: str | None = None) -> str:
     """The suite's ``report.md`` from its ``results.json`` payload.
 
@@ -353,8 +366,7 @@ def render_report(results: Mapping[str, Any], analysis: str | None = None) -> st
         "```",
         "",
         f"Machine: {machine['cpu']}, {machine['cores']} cores, jax {machine['jax']} "
-        f"({machine['backend']}); the cores were shared with other jobs, so wall clocks are "
-        "upper bounds.",
+        f"({machine['backend']}).{_load_note(results, machine['cores'])}",
     ]
     if analysis:
         out += ["", "## Analysis", "", analysis.strip()]

@@ -150,6 +150,7 @@ def every_method(tmp_path_factory):
         progress=False,
         log=lines.append,
         commands=["python -m experiments.compare --suite main --budget smoke"],
+        compiler_options=compare.FAST_COMPILE,
     )
     return out_dir, payload, lines
 
@@ -228,6 +229,7 @@ def test_skill_length_ablation_runs_with_its_own_priors(tmp_path, horizon):
         methods=[method],
         progress=False,
         log=lambda _: None,
+        compiler_options=compare.FAST_COMPILE,
     )
     result = payload["methods"][method.name]
     assert result["horizon"] == horizon
