@@ -219,7 +219,9 @@ def test_a_rerun_needs_resume_and_then_skips_finished_methods(every_method):
     )
 
 
-@pytest.mark.parametrize("horizon", [1, 5, 20])
+# The extremes of the ablation: T = 1 (a skill per simulation step) and T = 20; T = 5 takes the
+# same code path as T = 10, which the suite fixture runs.
+@pytest.mark.parametrize("horizon", [1, 20])
 def test_skill_length_ablation_runs_with_its_own_priors(tmp_path, horizon):
     method = compare.METHODS[f"asap_rl_t{horizon}"]
     payload = compare.run_suite(
