@@ -17,6 +17,7 @@ pipeline configuration, and a resume with a different one is refused.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -109,9 +110,10 @@ class Context:
     log: Callable[[str], None]
     timings: dict[str, float]
 
-    @property
+    @functools.cached_property
     def train_env(self) -> Any:
-        """The auto-resetting skill-space environment the trainers use."""
+        """The auto-resetting skill-space environment the trainers use (one object, so that
+        ``asap_jax.train.run`` reuses its compiled programs across calls)."""
         return envs.AutoResetWrapper(self.skill_env)
 
 
