@@ -38,15 +38,7 @@ from asap_jax.priors import pretrain_actor
 from asap_jax.skill_env import SkillEnv
 from asap_jax.train import TrainConfig, run
 from experiments.presets import PipelineConfig
-
-METRICS = ("return", "success", "road_completion", "collision", "passed_cars")
-METRIC_TITLES = {
-    "return": "episode reward",
-    "success": "success rate",
-    "road_completion": "road completion",
-    "collision": "collision rate",
-    "passed_cars": "passed cars / episode",
-}
+from experiments.report import METRIC_TITLES, METRICS
 
 
 class RunDirError(RuntimeError):
