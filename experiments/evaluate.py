@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             evaluate_episodes(
                 ctx.skill_env,
                 ctx.env_params,
-                policy(ctx.sac, params, True),
+                ctx.sac.act,
+                params,
                 jax.random.fold_in(jax.random.PRNGKey(args.seed), s),
                 args.episodes,
                 cfg.eval_max_decisions,

@@ -466,24 +466,34 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
 def evaluate_episodes(
     skill_env: SkillEnv,
     env_params: Any,
-    policy_fn: Callable,
+    act: Callable,
+    actor_params: Any,
     key: jax.Array,
     num_episodes: int,
     max_decisions: int,
 ) -> dict[str, np.ndarray]:
-    """Per-episode results of ``num_episodes`` fresh episodes (vmapped, one jitted scan).
+    """Per-episode results of ``num_episodes`` fresh episodes of the deterministic policy.
 
-    Episodes that have not ended after ``max_decisions`` skills count as they stand.
+    One jitted scan over vmapped episodes; the actor parameters are traced, so every seed and
+    every checkpoint of one agent reuses one compiled program. Episodes that have not ended
+    after ``max_decisions`` skills count as they stand.
+
+    Args:
+        skill_env, env_params: the skill-space environment (not auto-resetting).
+        act: ``act(actor_params, obs, key, deterministic) -> actions`` (e.g. ``sac.act``).
+        actor_params: the actor's parameters.
+        key: PRNG key of the episodes.
+        num_episodes, max_decisions: static sizes.
 
     Returns:
         Host arrays (num_episodes,): ``return``, every env metric, and ``decisions``.
     """
     return jax.device_get(
-        _evaluate(skill_env, env_params, policy_fn, key, num_episodes, max_decisions)
+        _evaluate(skill_env, env_params, act, actor_params, key, num_episodes, max_decisions)
     )
 
 
-def _evaluate(skill_env, env_params, policy_fn, key, num_episodes, max_decisions):
+def _evaluate(skill_env, env_params, act, actor_params, key, num_episodes, max_decisions):
     reset_key, run_key = jax.random.split(key)
     obs, state = jax.vmap(skill_env.reset, in_axes=(0, None))(
         jax.random.split(reset_key, num_episodes), env_params
@@ -493,8 +503,9 @@ def _evaluate(skill_env, env_params, policy_fn, key, num_episodes, max_decisions
         obs, state, total, count = carry
         act_key, step_key = jax.random.split(k)
         active = ~state.done
+        actions = act(actor_params, obs, act_key, True)
         obs, state, reward, *_ = jax.vmap(skill_env.step, in_axes=(0, 0, 0, None))(
-            jax.random.split(step_key, num_episodes), state, policy_fn(obs, act_key), env_params
+            jax.random.split(step_key, num_episodes), state, actions, env_params
         )
         return (obs, state, total + reward, count + active), None
 
@@ -507,7 +518,7 @@ def _evaluate(skill_env, env_params, policy_fn, key, num_episodes, max_decisions
     return out
 
 
-_evaluate = jax.jit(_evaluate, static_argnums=(0, 2, 4, 5))
+_evaluate = jax.jit(_evaluate, static_argnums=(0, 2, 5, 6))
 
 
 def record_episode(
@@ -565,7 +576,8 @@ def stage_evaluate(
                 evaluate_episodes(
                     ctx.skill_env,
                     ctx.env_params,
-                    policy(ctx.sac, params, True),
+                    ctx.sac.act,
+                    params,
                     jax.random.fold_in(key, s),
                     cfg.eval_episodes,
                     cfg.eval_max_decisions,
