@@ -188,7 +188,14 @@ def nearer_leader(a: Neighbours, b: Neighbours) -> Neighbours:
 
 
 def lane_occupancy(
-    road: Road, d: jax.Array, width: jax.Array, lane: jax.Array, max_lanes: int
+    road: Road,
+    d: jax.Array,
+    width: jax.Array,
+    lane: jax.Array,
+    max_lanes: int,
+    *,
+    length: jax.Array | None = None,
+    rel_heading: jax.Array | None = None,
 ) -> jax.Array:
     """Lanes each vehicle occupies: those its body overlaps, plus the lane it changes into.
 
@@ -198,6 +205,9 @@ def lane_occupancy(
         width: (M,) body widths, m.
         lane: (M,) int32 lanes the vehicles drive in or change into.
         max_lanes: static number of lane slots.
+        length: (M,) body lengths in m; with ``rel_heading``, the lateral extent of a body turned
+            off the lane is used (otherwise the body is taken as aligned with the lane).
+        rel_heading: (M,) heading relative to the road, rad.
 
     Returns:
         (M, max_lanes) bool.
@@ -205,9 +215,12 @@ def lane_occupancy(
     lanes = jnp.arange(max_lanes)
     lo = lanes * road.lane_width
     hi = lo + road.lane_width
+    half = 0.5 * width
+    if length is not None and rel_heading is not None:
+        half = 0.5 * (width * jnp.cos(rel_heading) + length * jnp.abs(jnp.sin(rel_heading)))
     margin = 0.2  # m, a body that only grazes a lane line does not occupy the next lane
-    touch = (d[:, None] + 0.5 * width[:, None] - margin > lo[None, :]) & (
-        d[:, None] - 0.5 * width[:, None] + margin < hi[None, :]
+    touch = (d[:, None] + half[:, None] - margin > lo[None, :]) & (
+        d[:, None] - half[:, None] + margin < hi[None, :]
     )
     return (touch | (lane[:, None] == lanes[None, :])) & (lanes[None, :] < road.num_lanes)
 
@@ -224,6 +237,10 @@ def _idm(params: EnvParams, speed, desired, gap, approach):
         time_headway=params.idm_time_headway,
         delta=params.idm_delta,
     )
+
+
+def _wrap(angle: jax.Array) -> jax.Array:
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
 
 
 def _gather(values: jax.Array, index: jax.Array, fill: float) -> jax.Array:
@@ -247,8 +264,15 @@ def step_traffic(
     The ego takes part as an obstacle (a leader or follower other vehicles react to; its own
     motion is not computed here). Vehicles drive at their lane's target speed with IDM behind the
     nearer leader of the lane they are in and the lane they change into, decide lane changes by
-    MOBIL every ``mobil_period`` (desynchronised timers) and move laterally with a first-order,
-    rate-limited approach to the new lane centre. Vehicles that leave the road become invalid.
+    MOBIL every ``mobil_period`` (desynchronised timers) and change lanes along a path in space:
+    the middle of the rear bumper approaches the new lane centre with the distance constant
+    ``max(speed x lane_change_time, lane_change_min_length_m)``, the heading is the path's slope
+    (at most ``lane_change_max_heading_rad`` off the lane, and at most
+    ``lane_change_max_lateral_speed`` sideways) and turns by at most ``lane_change_max_curvature``
+    per metre travelled. Lateral motion is proportional to the distance travelled, so a vehicle
+    that brakes mid change slows sideways too and a stopped one stands still; a body pivots about
+    its rear, so with the distance constant at least the body length it never crosses a road
+    edge. Vehicles that leave the road become invalid.
 
     Returns:
         The new ``Traffic``.
@@ -264,9 +288,15 @@ def step_traffic(
     present = jnp.append(traffic.valid, True)
     lane = jnp.append(traffic.lane, road_lib.lane_index(road, ego_d))
     desired = jnp.append(lane_speeds[traffic.lane], ego_speed)  # the ego "desires" its speed
+    rel_heading = _wrap(traffic.heading - road_lib.heading_at(road, traffic.s))
+    # The ego's body is taken as aligned with the lane (its lane test uses its centre only).
+    occ_heading = jnp.append(rel_heading, 0.0)
 
     order, rank = sort_by_position(s, present)
-    occupied = lane_occupancy(road, d, width, lane, max_lanes) & present[:, None]
+    occupied = lane_occupancy(
+        road, d, width, lane, max_lanes, length=length, rel_heading=occ_heading
+    )
+    occupied = occupied & present[:, None]
     links = lane_links(order, rank, occupied)
     in_lane = neighbours(links, s, length, lane)
     own = nearer_leader(in_lane, neighbours(links, s, length, road_lib.lane_index(road, d)))
@@ -276,8 +306,14 @@ def step_traffic(
 
     accel_old = idm_behind(own.leader, own.leader_gap, v, desired)[:n]
 
+    # The lateral reference point is the middle of the rear bumper: a turning body pivots about
+    # its rear, so the rear never swings out of the lane being left.
+    d_rear = traffic.d - 0.5 * traffic.length * jnp.sin(rel_heading)
+
     # MOBIL towards the left (+1) and right (-1) lanes.
-    settled = jnp.abs(traffic.d - road_lib.lane_center(road, traffic.lane)) < 0.2
+    settled = (jnp.abs(d_rear - road_lib.lane_center(road, traffic.lane)) < 0.2) & (
+        jnp.abs(rel_heading) < 0.02
+    )
     decide = traffic.valid & settled & (traffic.decision_timer <= 0.0) & (traffic.speed > 1.0)
     of, of_gap = in_lane.follower[:n], in_lane.follower_gap[:n]
     own_lead, own_gap = in_lane.leader[:n], in_lane.leader_gap[:n]
@@ -341,16 +377,26 @@ def step_traffic(
     speed = jnp.clip(traffic.speed + accel * config.dt, 0.0, params.traffic_max_speed)
     new_s = traffic.s + 0.5 * (traffic.speed + speed) * config.dt
 
-    # Lateral motion: first-order approach to the target lane centre, rate limited.
-    lat_speed = jnp.clip(
-        (road_lib.lane_center(road, new_lane) - traffic.d) / params.lane_change_time,
-        -params.lane_change_max_lateral_speed,
-        params.lane_change_max_lateral_speed,
+    # Lateral motion along a path in space: the rear approaches the new lane centre with a
+    # distance constant, the heading follows the path's slope, turning by at most
+    # ``lane_change_max_curvature`` per metre travelled; a stopped vehicle does not move sideways.
+    travelled = new_s - traffic.s
+    length_scale = jnp.maximum(
+        traffic.speed * params.lane_change_time, params.lane_change_min_length_m
     )
-    new_d = traffic.d + lat_speed * config.dt
+    max_slope = jnp.minimum(
+        jnp.tan(params.lane_change_max_heading_rad),
+        params.lane_change_max_lateral_speed / jnp.maximum(speed, 1e-3),
+    )
+    error = road_lib.lane_center(road, new_lane) - d_rear
+    wanted = jnp.arctan(jnp.clip(error / length_scale, -max_slope, max_slope))
+    max_turn = params.lane_change_max_curvature * travelled
+    new_rel_heading = rel_heading + jnp.clip(wanted - rel_heading, -max_turn, max_turn)
+    new_d_rear = d_rear + jnp.tan(new_rel_heading) * travelled
+    new_d = new_d_rear + 0.5 * traffic.length * jnp.sin(new_rel_heading)
     valid = traffic.valid & (new_s - 0.5 * traffic.length < road.length)
     xy = road_lib.to_world(road, new_s, new_d)
-    heading = road_lib.heading_at(road, new_s) + jnp.arctan2(lat_speed, jnp.maximum(speed, 0.5))
+    heading = road_lib.heading_at(road, new_s) + new_rel_heading
     return traffic.replace(
         s=new_s,
         d=new_d,
@@ -366,6 +412,60 @@ def step_traffic(
     )
 
 
+def spawn_spacing(
+    occupied: jax.Array,
+    slot_s: jax.Array,
+    length: jax.Array,
+    lane_speed: jax.Array,
+    *,
+    min_gap: jax.Array,
+    time_headway: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Positions and speeds of spawned vehicles that respect IDM's jam distance and headway.
+
+    Along each lane, a vehicle whose bumper gap to the one ahead would be shorter than
+    ``min_gap`` moves forward just enough (the shift carries down the platoon: a segmented
+    running maximum, no loop). Each vehicle then starts at the IDM equilibrium speed of its gap,
+    ``(gap - min_gap) / time_headway``, capped by its lane speed and by the speed of every
+    vehicle ahead of it, so no vehicle needs to brake hard on its first step.
+
+    Args:
+        occupied: (L, K) bool, slot k of lane l holds a vehicle.
+        slot_s: (L, K) slot positions in m, increasing along K.
+        length: (L, K) body lengths in m (any value where not occupied).
+        lane_speed: (L, 1) or (L, K) target speeds in m/s.
+        min_gap: IDM jam distance s0 in m.
+        time_headway: IDM time headway T in s.
+
+    Returns:
+        ``(s, speed)``, each (L, K) (meaningful where ``occupied``).
+    """
+    num_slots = occupied.shape[1]
+    idx = jnp.arange(num_slots, dtype=jnp.int32)
+    last = jax.lax.cummax(jnp.where(occupied, idx, -1), axis=1)
+    prev = jnp.concatenate([jnp.full_like(last[:, :1], -1), last[:, :-1]], axis=1)
+    prev_len = jnp.take_along_axis(length, jnp.maximum(prev, 0), axis=1)
+    spacing = jnp.where(occupied & (prev >= 0), 0.5 * (length + prev_len) + min_gap, 0.0)
+    total = jnp.cumsum(spacing, axis=1)
+    # s_i = max(slot_i, s_prev + spacing_i), unrolled: G_i + max_{j <= i} (slot_j - G_j).
+    s = jax.lax.cummax(jnp.where(occupied, slot_s - total, -jnp.inf), axis=1) + total
+    s = jnp.where(occupied, s, slot_s)
+    first = jax.lax.cummin(jnp.where(occupied, idx, num_slots), axis=1, reverse=True)
+    nxt = jnp.concatenate([first[:, 1:], jnp.full_like(first[:, :1], num_slots)], axis=1)
+    has_next = nxt < num_slots
+    nxt = jnp.minimum(nxt, num_slots - 1)
+    gap = (
+        jnp.take_along_axis(s, nxt, axis=1)
+        - s
+        - 0.5 * (length + jnp.take_along_axis(length, nxt, axis=1))
+    )
+    headway = jnp.maximum(time_headway, 1e-3)
+    equilibrium = jnp.where(has_next, (gap - min_gap) / headway, jnp.inf)
+    speed = jnp.clip(equilibrium, 0.0, jnp.broadcast_to(lane_speed, s.shape))
+    speed = jax.lax.cummin(jnp.where(occupied, speed, jnp.inf), axis=1, reverse=True)
+    return s, jnp.where(occupied, speed, 0.0)
+
+
 def spawn_traffic(
     key: jax.Array,
     config: HighwayConfig,
@@ -379,7 +479,9 @@ def spawn_traffic(
 
     Slots lie every ``slot_spacing_m`` from ``spawn_start_m`` to ``spawn_range_m`` on each lane;
     ``floor(slots x density)`` of them, drawn uniformly without replacement, get a vehicle of a
-    random type driving at its lane's target speed. Slots that would overlap the ego are skipped.
+    random type. Slots that would overlap the ego are skipped. Vehicles closer than the IDM jam
+    distance to the one ahead move forward, and every vehicle starts at the IDM equilibrium speed
+    of its gap, at most its lane's target speed (``spawn_spacing``).
 
     Returns:
         ``Traffic`` with ``config.max_vehicles`` slots.
@@ -403,12 +505,23 @@ def spawn_traffic(
     chosen = jnp.concatenate([chosen, jnp.zeros((pad,), chosen.dtype)])
     valid = jnp.arange(n) < count
     lane = slot_lane[chosen].astype(jnp.int32)
-    s = slot_s[chosen]
     sizes = jnp.asarray(VEHICLE_TYPES, jnp.float32)
     vtype = jax.random.choice(type_key, len(VEHICLE_TYPES), (n,), p=jnp.asarray(VEHICLE_TYPE_PROBS))
     length, width = sizes[vtype, 0], sizes[vtype, 1]
+    # Per-slot grids (lane, slot) of the chosen vehicles; pads repeat slot 0 with valid False.
+    occ = jnp.zeros(slot_s.shape, bool).at[chosen].max(valid).reshape(max_lanes, k)
+    grid_len = jnp.zeros(slot_s.shape).at[chosen].max(jnp.where(valid, length, 0.0))
+    grid_s, grid_v = spawn_spacing(
+        occ,
+        slot_s.reshape(max_lanes, k),
+        grid_len.reshape(max_lanes, k),
+        lane_speeds[:, None],
+        min_gap=params.idm_min_gap,
+        time_headway=params.idm_time_headway,
+    )
+    s = grid_s.reshape(-1)[chosen]
+    speed = grid_v.reshape(-1)[chosen]
     d = road_lib.lane_center(road, lane)
-    speed = lane_speeds[lane]
     xy = road_lib.to_world(road, s, d)
     false = jnp.zeros((n,), bool)
     return Traffic(
@@ -421,7 +534,7 @@ def spawn_traffic(
         accel=jnp.zeros((n,)),
         length=length,
         width=width,
-        target_speed=speed,
+        target_speed=lane_speeds[lane],
         lane=lane,
         # Desynchronised decision timers, as highway-env, so not every car decides at once.
         decision_timer=params.mobil_period * jax.random.uniform(timer_key, (n,)),

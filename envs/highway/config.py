@@ -237,6 +237,14 @@ class EnvParams:
     MOBIL (Kesting et al. 2007), defaults as highway-env: politeness p, acceleration-gain
     threshold, the safe braking b_safe imposed on the new follower, and the decision period.
 
+    Lane changes follow a path in space, not in time (see ``envs.traffic.step_traffic``): the
+    rear of the vehicle approaches the new lane centre with the distance constant
+    ``max(speed x lane_change_time, lane_change_min_length_m)``, its heading is the path's slope,
+    bounded by ``lane_change_max_heading_rad`` and by ``lane_change_max_lateral_speed / speed``, and
+    turns by at most ``lane_change_max_curvature`` per metre travelled. A vehicle that stops mid
+    change stops moving sideways. With ``lane_change_min_length_m`` at least the longest body
+    length, no body crosses a road edge.
+
     Traffic target speeds: ``lane_speed_mean ± lane_speed_spread`` drawn per lane per episode
     (the original: 15 km/h ± 4 km/h).
 
@@ -255,6 +263,9 @@ class EnvParams:
     mobil_period: float = 1.0  # s
     lane_change_time: float = 1.0  # s, time constant of the lateral approach to the new lane
     lane_change_max_lateral_speed: float = 1.0  # m/s
+    lane_change_min_length_m: float = 6.0  # m, shortest distance constant of a lane change
+    lane_change_max_heading_rad: float = 0.25  # rad, largest heading off the lane
+    lane_change_max_curvature: float = 0.2  # 1/m, heading change per metre travelled
     lane_speed_mean: float = 15.0 * KMH  # m/s
     lane_speed_spread: float = 4.0 * KMH  # m/s
     traffic_max_speed: float = 30.0  # m/s

@@ -157,9 +157,22 @@ def test_reset_statistics_match_the_configuration():
     count = np.asarray(states.traffic.valid.sum(-1))
     expected = np.floor(lanes * env.config.slots_per_lane * 0.3)
     np.testing.assert_array_equal(count, expected)
-    s = np.asarray(states.traffic.s)[np.asarray(states.traffic.valid)]
-    assert s.min() >= 15.0 and s.max() < 200.0
-    np.testing.assert_allclose(np.mod(s - 15.0, 10.0), 0.0, atol=1e-4)
+    # Each vehicle sits on its slot, or exactly the jam distance ahead of the vehicle behind it
+    # (spawning moves a vehicle forward out of its follower's jam distance).
+    t = states.traffic
+    s_all, lane_all, len_all, valid_all = (np.asarray(x) for x in (t.s, t.lane, t.length, t.valid))
+    s = s_all[valid_all]
+    assert s.min() >= 15.0
+    on_slot = np.abs(np.mod(s - 15.0 + 5.0, 10.0) - 5.0) < 1e-3
+    assert on_slot.mean() > 0.8
+    for e in range(0, 400, 20):
+        for lane in np.unique(lane_all[e][valid_all[e]]):
+            sel = valid_all[e] & (lane_all[e] == lane)
+            order = np.argsort(s_all[e][sel])
+            ss, ll = s_all[e][sel][order], len_all[e][sel][order]
+            gaps = np.diff(ss) - 0.5 * (ll[1:] + ll[:-1])
+            moved = np.abs(np.mod(ss[1:] - 15.0 + 5.0, 10.0) - 5.0) >= 1e-3
+            np.testing.assert_allclose(gaps[moved], float(params.idm_min_gap), atol=1e-3)
     speeds = np.asarray(states.lane_speeds)
     assert speeds.min() >= 11 / 3.6 - 1e-4 and speeds.max() <= 19 / 3.6 + 1e-4
     lengths = np.asarray(states.traffic.length)[np.asarray(states.traffic.valid)]
