@@ -10,7 +10,8 @@ A checkpoint is written to a hidden temp directory next to it, every file is fsy
 directory is renamed into place (atomic on POSIX); a crash mid-write leaves only a temp
 directory, which `latest_checkpoint` ignores. Loading validates the format version, the config
 and every leaf against a template state and raises `CheckpointError` naming the file and the
-mismatch; nothing is ever written while loading.
+mismatch; nothing is ever written while loading. `restore_latest` falls back to the previous
+kept checkpoint when the newest does not load, and says so.
 """
 
 from __future__ import annotations
@@ -18,21 +19,30 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import zipfile
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
+from asap_jax.files import READ_ERRORS, FileValidationError, config_diff
 from asap_jax.types import PyTree
 
 FORMAT_VERSION = 1
 _PREFIX = "chunk_"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(FileValidationError, RuntimeError):
     """A checkpoint is unreadable or incompatible with the current run."""
+
+
+class CheckpointConfigError(CheckpointError):
+    """A readable checkpoint was written with another run configuration."""
+
+
+_META_KEYS = ("format_version", "step", "config", "treedef", "leaves")
 
 
 def _is_prng_key(x: Any) -> bool:
@@ -153,31 +163,39 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """The meta.json of checkpoint `path`; CheckpointError if missing or unreadable."""
     meta_file = Path(path) / "meta.json"
     try:
-        with open(meta_file) as f:
+        with open(meta_file, encoding="utf-8") as f:
             meta = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"checkpoint metadata {meta_file} is unreadable: {e}") from e
+    except READ_ERRORS as e:
+        raise CheckpointError(
+            f"checkpoint metadata {meta_file} is unreadable ({type(e).__name__}: {e}); the "
+            "checkpoint is truncated or corrupt"
+        ) from e
+    if not isinstance(meta, dict):
+        raise CheckpointError(
+            f"checkpoint metadata {meta_file} holds a JSON {type(meta).__name__}, not a "
+            "checkpoint description"
+        )
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(
             f"{meta_file} has format version {meta.get('format_version')!r}; this code reads "
             f"version {FORMAT_VERSION}"
         )
+    missing = [k for k in _META_KEYS if k not in meta]
+    leaves = meta.get("leaves")
+    if missing or not isinstance(leaves, list):
+        raise CheckpointError(
+            f"checkpoint metadata {meta_file} lacks {', '.join(missing) or 'a leaf list'}; it "
+            "is not a checkpoint of this code"
+        )
+    for i, leaf in enumerate(leaves):
+        if not isinstance(leaf, dict) or not {"path", "shape", "dtype"} <= set(leaf):
+            raise CheckpointError(f"checkpoint metadata {meta_file}: leaf entry {i} is malformed")
+    meta.setdefault("extras", {})
     return meta
 
 
-def _config_diff(saved: Any, current: Any, prefix: str = "") -> list[str]:
-    if isinstance(saved, dict) and isinstance(current, dict):
-        out = []
-        for k in sorted(set(saved) | set(current)):
-            name = f"{prefix}.{k}" if prefix else str(k)
-            if k not in saved:
-                out.append(f"{name}: missing in checkpoint, now {current[k]!r}")
-            elif k not in current:
-                out.append(f"{name}: {saved[k]!r} in checkpoint, absent now")
-            else:
-                out.extend(_config_diff(saved[k], current[k], name))
-        return out
-    return [] if saved == current else [f"{prefix}: {saved!r} in checkpoint, {current!r} now"]
+def _config_diff(saved: Any, current: Any) -> list[str]:
+    return config_diff(saved, current, where="checkpoint")
 
 
 def check_config(path: str | os.PathLike, config: dict[str, Any]) -> dict[str, Any]:
@@ -190,7 +208,7 @@ def check_config(path: str | os.PathLike, config: dict[str, Any]) -> dict[str, A
     meta = read_metadata(path)
     diff = _config_diff(meta["config"], config)
     if diff:
-        raise CheckpointError(
+        raise CheckpointConfigError(
             f"checkpoint {path / 'meta.json'} was written with a different configuration; "
             "start a new run directory or restore the old settings. Differences:\n  "
             + "\n  ".join(diff)
@@ -237,8 +255,10 @@ def load_checkpoint(
     try:
         with np.load(npz_file, allow_pickle=False) as data:
             host_leaves = [np.array(data[f"leaf_{i}"]) for i in range(len(saved))]
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as e:
-        raise CheckpointError(f"checkpoint data {npz_file} is corrupt or truncated: {e}") from e
+    except READ_ERRORS as e:  # EOFError (empty), BadZipFile, KeyError (missing leaf), OSError...
+        raise CheckpointError(
+            f"checkpoint data {npz_file} is corrupt or truncated ({type(e).__name__}: {e})"
+        ) from e
     for i, (x, s) in enumerate(zip(host_leaves, saved, strict=True)):
         if list(x.shape) != s["shape"] or str(x.dtype) != s["dtype"]:
             raise CheckpointError(
@@ -252,3 +272,69 @@ def load_checkpoint(
         else:
             leaves.append(x)
     return jax.tree.unflatten(jax.tree.structure(template), leaves), meta
+
+
+def restore_latest(
+    ckpt_dir: str | os.PathLike,
+    template: PyTree,
+    config: dict[str, Any] | None = None,
+    *,
+    warn: Callable[[str], None] | None = None,
+) -> tuple[PyTree, dict[str, Any], Path, list[Path]]:
+    """Loads the newest kept checkpoint of `ckpt_dir` that loads, newest first.
+
+    A checkpoint that fails to load (truncated, corrupt, unreadable) is reported through `warn`
+    with its path and the reason, and the previous kept one is tried; nothing is written,
+    moved or deleted. A configuration mismatch is not a corruption: it is raised at once.
+
+    Args:
+        ckpt_dir: the run's checkpoint directory.
+        template: the expected state (see `load_checkpoint`).
+        config: if given, must equal the checkpoints' stored config.
+        warn: receives one message per checkpoint skipped (default: `warnings.warn`).
+
+    Returns:
+        (state, metadata, the checkpoint loaded, the newer checkpoints that failed to load).
+
+    Raises:
+        CheckpointConfigError: the newest readable checkpoint has another configuration.
+        CheckpointError: no checkpoint loads (listing every one tried and why), or none exists.
+    """
+    warn = warn or (lambda msg: warnings.warn(msg, RuntimeWarning, stacklevel=3))
+    candidates = list_checkpoints(ckpt_dir)[::-1]
+    if not candidates:
+        raise CheckpointError(f"{ckpt_dir} holds no checkpoint")
+    failed: list[tuple[Path, CheckpointError]] = []
+    for path in candidates:
+        try:
+            state, meta = load_checkpoint(path, template, config)
+        except CheckpointConfigError:
+            raise
+        except CheckpointError as err:
+            failed.append((path, err))
+            continue
+        for bad, err in failed:
+            warn(
+                f"checkpoint {bad} does not load ({err}); falling back to the previous kept "
+                f"checkpoint {path}"
+            )
+        return state, meta, path, [p for p, _ in failed]
+    raise CheckpointError(
+        f"no checkpoint in {ckpt_dir} loads; tried, newest first:\n  "
+        + "\n  ".join(f"{p}: {e}" for p, e in failed)
+        + "\nDelete the checkpoints directory to restart the stage from scratch."
+    )
+
+
+def set_aside(path: str | os.PathLike) -> Path:
+    """Renames checkpoint `path` to `unreadable_<name>[_<n>]` beside it, so that neither
+    `latest_checkpoint` nor pruning nor a new save of the same step touches it again (it is
+    kept for inspection, never deleted). Returns the new path."""
+    path = Path(path)
+    target = path.with_name(f"unreadable_{path.name}")
+    n = 1
+    while target.exists():
+        target = path.with_name(f"unreadable_{path.name}_{n}")
+        n += 1
+    os.replace(path, target)
+    return target

@@ -8,6 +8,8 @@ and stays small (a scene is ~6 KB; a 200 × 200 × 5 BEV is 200 KB).
 
 Files are ``.npz`` archives written atomically (temp file + rename) with a format version and
 JSON metadata; ``load`` validates shapes, dtypes, version and consistency and says what is wrong.
+A file saved with ``config`` (the settings that produced it) carries their fingerprint, and
+``load`` with ``config`` refuses a file made with other settings (or by an older version).
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from asap_jax.experts import RuleExpertConfig, expert_action
+from asap_jax.files import FileValidationError, canonical, check_fingerprint, fingerprint
+from envs import validation
 from envs.ego import bicycle_step
 from envs.highway.state import EnvState
 
@@ -31,7 +35,7 @@ FORMAT_VERSION = 1
 STATE_COLUMNS = ("x", "y", "heading", "speed", "accel")  # world frame, m, rad, m/s, m/s²
 
 
-class DemoFileError(ValueError):
+class DemoFileError(FileValidationError):
     """A demonstration file is missing, corrupt, of another format version or inconsistent."""
 
 
@@ -132,7 +136,14 @@ def collect_rule_expert(
     Returns:
         ``Demonstrations`` with real controls.
     """
+    for name, value in (
+        ("num_episodes", num_episodes),
+        ("horizon", horizon),
+        ("max_steps", max_steps),
+    ):
+        validation.check_int("collect_rule_expert", name, value, lo=1)
     expert = RuleExpertConfig() if expert is None else expert
+    validation.check_type("collect_rule_expert", "expert", expert, RuleExpertConfig)
     num_blocks = -(-max_steps // horizon)
     cfg = env.config
 
@@ -200,6 +211,8 @@ def collect_skill_agent(
     Returns:
         ``Demonstrations`` with NaN controls (the ego follows skills, not controls).
     """
+    validation.check_int("collect_skill_agent", "num_episodes", num_episodes, lo=1)
+    validation.check_int("collect_skill_agent", "max_decisions", max_decisions, lo=1)
     horizon = skill_env.horizon
 
     def run(k):
@@ -246,8 +259,15 @@ def _flatten_scenes(scenes: Any) -> dict[str, np.ndarray]:
     return {"scene/" + jax.tree_util.keystr(path): np.asarray(x) for path, x in leaves}
 
 
-def save(demos: Demonstrations, path: str | os.PathLike) -> Path:
-    """Write ``demos`` to ``path`` (``.npz``) atomically; returns the path."""
+def save(demos: Demonstrations, path: str | os.PathLike, config: Any = None) -> Path:
+    """Write ``demos`` to ``path`` (``.npz``) atomically; returns the path.
+
+    Args:
+        demos: the demonstrations.
+        path: the file.
+        config: JSON-able settings that produced them (environment, expert, ...); stored with
+            their fingerprint, so that ``load(..., config=...)`` can refuse foreign files.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(
@@ -257,6 +277,8 @@ def save(demos: Demonstrations, path: str | os.PathLike) -> Path:
         state_columns=list(STATE_COLUMNS),
         saved_unix_time=time.time(),
     )
+    if config is not None:
+        meta.update(config=canonical(config), fingerprint=fingerprint(config))
     arrays = {
         "states": demos.states,
         "controls": demos.controls,
@@ -274,17 +296,20 @@ def save(demos: Demonstrations, path: str | os.PathLike) -> Path:
     return path
 
 
-def load(path: str | os.PathLike, scene_template: Any) -> Demonstrations:
+def load(path: str | os.PathLike, scene_template: Any, config: Any = None) -> Demonstrations:
     """Read and validate a demonstration file written by ``save``.
 
     Args:
         path: the ``.npz`` file.
         scene_template: one scene state (e.g. ``env.reset_state(key, params)``) giving the
             expected structure and per-scene shapes of the stored scenes.
+        config: if given, the settings the file must have been saved with (``save``'s
+            ``config``); a file without a fingerprint (older versions) is refused too.
 
     Raises:
-        DemoFileError: missing or unreadable file, wrong format version, missing arrays, or
-            shapes that do not fit together or do not fit the environment.
+        DemoFileError: missing or unreadable file, wrong format version, missing arrays,
+            shapes that do not fit together or do not fit the environment, or another
+            configuration.
     """
     path = Path(path)
     if not path.is_file():
@@ -299,8 +324,10 @@ def load(path: str | os.PathLike, scene_template: Any) -> Demonstrations:
             raise DemoFileError(f"{path} lacks the array {name!r}; is it a demonstration file?")
     try:
         meta = json.loads(str(data["metadata"]))
-    except json.JSONDecodeError as err:
+    except (ValueError, TypeError) as err:  # JSONDecodeError is a ValueError
         raise DemoFileError(f"{path} has unreadable metadata ({err}).") from err
+    if not isinstance(meta, dict):
+        raise DemoFileError(f"{path} has metadata of type {type(meta).__name__}, not a dict.")
     version = meta.get("format_version")
     if version != FORMAT_VERSION:
         raise DemoFileError(
@@ -309,6 +336,9 @@ def load(path: str | os.PathLike, scene_template: Any) -> Demonstrations:
         )
     states, controls = data["states"], data["controls"]
     lengths, success = data["lengths"], data["success"]
+    for name, kinds in (("states", "f"), ("controls", "f"), ("lengths", "iu"), ("success", "b")):
+        if data[name].dtype.kind not in kinds:
+            raise DemoFileError(f"{path}: {name} has dtype {data[name].dtype}; is it a demo file?")
     if states.ndim != 3 or states.shape[-1] != len(STATE_COLUMNS):
         raise DemoFileError(f"{path}: states must be (E, S, 5), got {states.shape}.")
     e, s = states.shape[:2]
@@ -320,7 +350,10 @@ def load(path: str | os.PathLike, scene_template: Any) -> Demonstrations:
         raise DemoFileError(f"{path}: lengths must lie in [1, {s}].")
     if not np.all(np.isfinite(states[np.arange(s)[None, :] < lengths[:, None]])):
         raise DemoFileError(f"{path}: states hold non-finite values inside the episodes.")
-    horizon = int(meta.get("horizon", 0))
+    if config is not None:
+        check_fingerprint(path, meta, config, redo="recollect them", error=DemoFileError)
+    horizon = meta.get("horizon", 0)
+    horizon = horizon if isinstance(horizon, int) and not isinstance(horizon, bool) else 0
     if horizon < 1:
         raise DemoFileError(f"{path}: metadata has no valid horizon ({meta.get('horizon')!r}).")
     num_scenes = -(-(s - 1) // horizon)

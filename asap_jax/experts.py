@@ -12,12 +12,14 @@ its target lane, carried by the caller.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
 
 from envs import road as road_lib
 from envs import traffic as traffic_lib
+from envs import validation
 from envs.highway.config import HighwayConfig
 from envs.highway.state import EnvState
 
@@ -57,13 +59,28 @@ class RuleExpertConfig:
     noise_std: float = 0.1
 
     def __post_init__(self):
+        units = {"desired_speed": "m/s", "accel_max": "m/s²", "decel_comfort": "m/s²"}
+        units.update(dict.fromkeys(("min_gap", "lookahead_m", "change_gain_m"), "m"))
+        units.update(dict.fromkeys(("safe_gap_ahead_m", "safe_gap_behind_m"), "m"))
+        units.update(time_headway="s", safe_time_behind_s="s", lateral_gain="rad/m")
+        units.update(max_heading_rad="rad", heading_gain="rad/rad")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
+            unit = units.get(f.name)
             if f.name == "noise_std":
-                if not value >= 0:
-                    raise ValueError(f"RuleExpertConfig.noise_std must be >= 0, got {value}.")
-            elif not value > 0:
-                raise ValueError(f"RuleExpertConfig.{f.name} must be > 0, got {value}.")
+                validation.check_number("RuleExpertConfig", f.name, value, lo=0.0)
+            else:
+                hi = math.pi / 2 if f.name == "max_heading_rad" else None
+                validation.check_number(
+                    "RuleExpertConfig",
+                    f.name,
+                    value,
+                    lo=0.0,
+                    lo_open=True,
+                    hi=hi,
+                    hi_open=True,
+                    unit=unit,
+                )
 
 
 def _lane_gaps(config: HighwayConfig, state: EnvState, lane: jax.Array):

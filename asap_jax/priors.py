@@ -14,6 +14,7 @@ dimensions) and a KL(N(μ, σ) ‖ N(μ, 0.61)) term with weight 1 pulls σ towa
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from typing import Any, Literal
@@ -24,8 +25,13 @@ import numpy as np
 import optax
 
 from asap_jax.agents.sac import SAC, log_prob
+from envs import validation
 
 _HALF_LOG_2PIE = 0.5 * math.log(2.0 * math.pi * math.e)
+PRETRAIN_NON_FINITE_HINT = (
+    "Likely causes: a learning rate too large, NaN or infinite observations or recovered "
+    "actions, or NaN initial parameters. Pretraining stopped; nothing of it was kept."
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,28 +63,17 @@ class ActorPretrainConfig:
     reference_kl_weight: float = 1.0
 
     def __post_init__(self):
+        owner = "ActorPretrainConfig"
+        num = functools.partial(validation.check_number, owner)
         for name in ("epochs", "batch_size", "decay_every_epochs"):
-            if getattr(self, name) < 1:
-                raise ValueError(
-                    f"ActorPretrainConfig.{name} must be >= 1, got {getattr(self, name)}."
-                )
-        if not self.learning_rate > 0:
-            raise ValueError(
-                f"ActorPretrainConfig.learning_rate must be > 0, got {self.learning_rate}."
-            )
-        if not 0.0 < self.holdout_fraction < 1.0:
-            raise ValueError(
-                "ActorPretrainConfig.holdout_fraction must be in (0, 1), "
-                f"got {self.holdout_fraction}."
-            )
-        if not 0.0 < self.action_margin < 0.5:
-            raise ValueError(
-                f"ActorPretrainConfig.action_margin must be in (0, 0.5), got {self.action_margin}."
-            )
-        if self.loss not in ("paper", "reference"):
-            raise ValueError(
-                f"ActorPretrainConfig.loss must be 'paper' or 'reference', got {self.loss!r}."
-            )
+            validation.check_int(owner, name, getattr(self, name), lo=1)
+        num("learning_rate", self.learning_rate, lo=0.0, lo_open=True)
+        num("entropy_weight", self.entropy_weight, lo=0.0)
+        num("holdout_fraction", self.holdout_fraction, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+        num("action_margin", self.action_margin, lo=0.0, hi=0.5, lo_open=True, hi_open=True)
+        validation.check_choice(owner, "loss", self.loss, ("paper", "reference"))
+        num("reference_sigma", self.reference_sigma, lo=0.0, lo_open=True)
+        num("reference_kl_weight", self.reference_kl_weight, lo=0.0)
 
 
 def pretrain_loss(
@@ -147,6 +142,10 @@ def pretrain_actor(
     Returns:
         ``(best_actor_params, history)`` where history holds one dict per epoch with
         ``train_loss``, ``train_nll``, ``val_nll`` and ``entropy``.
+
+    Raises:
+        NonFiniteLossError: a loss or metric of an epoch (or the initial validation NLL) is
+            NaN or infinite; training stops instead of going on with a broken actor.
     """
     obs_fn = (lambda x: x) if obs_fn is None else obs_fn
     actions = jnp.asarray(actions, jnp.float32)
@@ -208,6 +207,12 @@ def pretrain_actor(
 
     params, opt_state = actor_params, opt.init(actor_params)
     best_params, best_val = params, float(validate(params))
+    validation.check_finite_metrics(
+        {"val_nll": best_val},
+        where="actor pretraining before the first epoch",
+        hint="The initial actor or the held-out data (observations, recovered actions) hold "
+        "NaN or infinite values.",
+    )
     history = [
         {
             "epoch": 0,
@@ -228,6 +233,11 @@ def pretrain_actor(
             "val_nll": val,
             "entropy": float(aux["entropy"]),
         }
+        validation.check_finite_metrics(
+            {k: v for k, v in record.items() if k != "epoch"},
+            where=f"actor pretraining epoch {e}",
+            hint=PRETRAIN_NON_FINITE_HINT,
+        )
         history.append(record)
         if val < best_val:
             best_params, best_val = params, val

@@ -30,9 +30,12 @@ import jax.numpy as jnp
 from asap_jax import skills
 from asap_jax.skills import reference as reference_skills
 from envs import ego as ego_lib
+from envs import validation
 
 SkillKind = Literal["paper", "reference", "constant"]
 SKILL_KINDS = ("paper", "reference", "constant")
+# Longest horizon of the reference generator: its 30-m path at 1 m per step at most.
+REFERENCE_MAX_HORIZON = 29
 
 
 class SkillEnv:
@@ -55,21 +58,21 @@ class SkillEnv:
     ):
         if skill not in SKILL_KINDS:
             raise ValueError(f"skill must be one of {SKILL_KINDS}, got {skill!r}.")
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        validation.check_int(
+            "SkillEnv", "horizon", horizon, lo=1, what="an integer number of simulation steps"
+        )
+        if skill == "reference" and horizon > REFERENCE_MAX_HORIZON:
             raise ValueError(
-                f"horizon must be an int number of simulation steps >= 1, got {horizon!r}."
-            )
-        if skill == "reference" and horizon > 29:
-            raise ValueError(
-                "the reference generator's 30-m path supports horizons up to 29 steps "
-                f"(1 m per step at most); got {horizon}."
+                "the reference generator's 30-m path supports horizons up to "
+                f"{REFERENCE_MAX_HORIZON} steps (1 m per step at most); got {horizon}."
             )
         self.env = env
         self.skill = skill
         self.horizon = horizon
         if space is None:
             space = skills.SkillSpace(horizon=horizon, dt=env.config.dt)
-        elif space.horizon != horizon or space.dt != env.config.dt:
+        validation.check_type("SkillEnv", "space", space, skills.SkillSpace)
+        if space.horizon != horizon or space.dt != env.config.dt:
             raise ValueError(
                 f"space.horizon ({space.horizon}) and space.dt ({space.dt}) must equal the "
                 f"skill horizon ({horizon}) and the environment's dt ({env.config.dt})."

@@ -23,6 +23,7 @@ import math
 import signal
 import threading
 import time
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -39,6 +40,7 @@ from asap_jax.agents.replay import ReplayBuffer, ReplayState, make_replay_buffer
 from asap_jax.agents.sac import SAC
 from asap_jax.metrics_log import MetricsLogger, ProgressBar
 from asap_jax.types import Environment, EnvParams, Metrics, PolicyFn, PyTree, Transition
+from envs import validation
 
 Agent = SAC | PPO
 
@@ -97,13 +99,9 @@ class TrainConfig:
             "keep_checkpoints",
         )
         for name in positive:
-            value = getattr(self, name)
-            if not isinstance(value, int | np.integer) or value < 1:
-                raise ValueError(f"TrainConfig.{name}={value!r} must be an integer >= 1")
+            validation.check_int("TrainConfig", name, getattr(self, name), lo=1)
         for name in ("random_steps", "eval_every_chunks", "checkpoint_every_chunks"):
-            value = getattr(self, name)
-            if not isinstance(value, int | np.integer) or value < 0:
-                raise ValueError(f"TrainConfig.{name}={value!r} must be an integer >= 0")
+            validation.check_int("TrainConfig", name, getattr(self, name), lo=0)
         if self.min_replay_size > self.replay_capacity:
             raise ValueError(
                 f"TrainConfig.min_replay_size={self.min_replay_size} exceeds replay_capacity="
@@ -257,6 +255,27 @@ def _ratio(num: jax.Array, den: jax.Array) -> jax.Array:
     return jnp.where(den > 0, num / jnp.maximum(den, 1e-12), jnp.nan)
 
 
+def replay_item_spec(obs_spec: PyTree, action_size: int) -> Transition:
+    """The shape structs of one SAC replay item: a whole transition (obs and next_obs both
+    stored, see `asap_jax.agents.replay`).
+
+    Args:
+        obs_spec: `jax.ShapeDtypeStruct` of one observation (or of one scene, compact replay).
+        action_size: action dimension.
+
+    Returns:
+        A `Transition` of shape structs, for `make_replay_buffer` and memory estimates
+        (`asap_jax.agents.replay.replay_memory_bytes`).
+    """
+    return Transition(
+        obs=obs_spec,
+        action=jax.ShapeDtypeStruct((action_size,), jnp.float32),
+        reward=jax.ShapeDtypeStruct((), jnp.float32),
+        next_obs=obs_spec,
+        terminated=jax.ShapeDtypeStruct((), jnp.float32),
+    )
+
+
 def make_train(
     config: TrainConfig,
     env: Environment,
@@ -297,13 +316,7 @@ def make_train(
         item_obs = obs_spec
         if compact is not None:
             item_obs = _check_compact(compact, env, env_params, obs_spec)
-        example = Transition(
-            obs=item_obs,
-            action=jax.ShapeDtypeStruct((action_size,), jnp.float32),
-            reward=jax.ShapeDtypeStruct((), jnp.float32),
-            next_obs=item_obs,
-            terminated=jax.ShapeDtypeStruct((), jnp.float32),
-        )
+        example = replay_item_spec(item_obs, action_size)
         buffer = make_replay_buffer(config.replay_capacity, example, num_buffers=num_seeds)
     else:
         rollout = num_envs * config.rollout_steps
@@ -666,6 +679,46 @@ class History:
         return np.asarray(steps), np.asarray(values, dtype=float)
 
 
+# Chunk metrics that are counts (always finite) and ratios over finished episodes (NaN when no
+# episode finished in the chunk, which is fine). Every other `train/` metric is an agent loss or
+# statistic, averaged over the chunk's updates: it must be finite whenever updates were made.
+_COUNT_METRICS = ("train/episodes", "train/updates", "train/replay_size", "train/reward_per_step")
+_EPISODE_METRICS = ("train/episode_return", "train/episode_length")
+NON_FINITE_HINT = (
+    "Likely causes: a learning rate or reward scale too large for float32, NaN or infinite "
+    "observations or rewards from the environment, or NaN initial parameters. The run stopped "
+    "without saving this chunk; the newest checkpoint (if any) is the last good state."
+)
+
+
+def check_chunk_metrics(
+    metrics: dict[str, Any], env_metric_names: Sequence[str], chunk: int, env_steps: int
+) -> None:
+    """Stop the run when a chunk's losses or counters are NaN or infinite.
+
+    Args:
+        metrics: the chunk's `train/...` metrics (scalars, or per-seed vectors).
+        env_metric_names: the environment's episode metrics (ratios over finished episodes,
+            allowed to be NaN).
+        chunk: 1-based chunk index, for the message.
+        env_steps: environment steps after the chunk, for the message.
+
+    Raises:
+        NonFiniteLossError: names every non-finite metric, the chunk and the likely causes.
+    """
+    episodic = {*_EPISODE_METRICS, *(f"train/{n}" for n in env_metric_names)}
+    counts = {k: v for k, v in metrics.items() if k in _COUNT_METRICS}
+    losses = {
+        k: v
+        for k, v in metrics.items()
+        if k.startswith("train/") and k not in episodic and k not in _COUNT_METRICS
+    }
+    where = f"chunk {chunk} (env step {env_steps:,})"
+    validation.check_finite_metrics(counts, where=where, hint=NON_FINITE_HINT)
+    updated = np.asarray(metrics.get("train/updates", 1.0)) > 0
+    validation.check_finite_metrics(losses, where=where, hint=NON_FINITE_HINT, mask=updated)
+
+
 def _to_host(x: Any) -> Any:
     """Scalar (or per-seed vector) jax value → float / None / list for JSON."""
     a = np.asarray(jax.device_get(x), dtype=np.float64)
@@ -868,7 +921,16 @@ def run(
                 f"{run_dir} already holds checkpoints ({latest.name}); pass resume=True to "
                 "continue that run or choose a new run_dir"
             )
-        ckpt.check_config(latest, config_dict)
+        # The newest checkpoint whose metadata reads decides; unreadable ones are reported
+        # (and skipped) when the state is restored below.
+        for path in reversed(ckpt.list_checkpoints(ckpt_dir)):
+            try:
+                ckpt.check_config(path, config_dict)
+            except ckpt.CheckpointConfigError:
+                raise
+            except ckpt.CheckpointError:
+                continue
+            break
     programs = _programs(
         train_config,
         env,
@@ -891,7 +953,14 @@ def run(
     history = History()
     start_chunk = 0
     if latest is not None:
-        restored, meta = ckpt.load_checkpoint(latest, state, config_dict)
+        skipped: list[str] = []
+        restored, meta, _, unreadable = ckpt.restore_latest(
+            ckpt_dir, state, config_dict, warn=skipped.append
+        )
+        for bad, why in zip(unreadable, skipped, strict=True):
+            # Out of the way of pruning and of a new save of the same step, never deleted.
+            kept = ckpt.set_aside(bad)
+            warnings.warn(f"{why}; moved it to {kept}", RuntimeWarning, stacklevel=2)
         state = jax.tree.map(jnp.asarray, restored)
         start_chunk = int(meta["step"])
         history.records = meta["extras"].get("history", [])
@@ -943,6 +1012,8 @@ def run(
                 record: dict[str, Any] = {"chunk": c + 1}
                 env_steps = np.asarray(metrics.pop("env_steps"))
                 record["env_steps"] = int(env_steps.reshape(-1)[0])
+                # Before anything is logged or saved: a broken state never becomes a checkpoint.
+                check_chunk_metrics(metrics, trainer.metric_names, c + 1, record["env_steps"])
                 record.update({k: _to_host(v) for k, v in metrics.items()})
                 record["time/chunk_s"] = wall
                 record["time/env_steps_per_s"] = trainer.env_steps_per_chunk * num_seeds / wall

@@ -15,6 +15,7 @@ The script exits 1 when a target is missed.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 
@@ -41,8 +42,11 @@ def adversarial_actions(key: jax.Array, num_envs: int) -> jax.Array:
     return jnp.where(kind == 0, uniform, jnp.where(kind == 1, extreme, bad))
 
 
-def make_chunk(env, params, num_envs: int, chunk: int):
-    """A jitted program that advances ``chunk`` steps and sums the violations."""
+def make_chunk(env, params, num_envs: int, chunk: int, compiler_options: dict | None = None):
+    """A jitted program that advances ``chunk`` steps and sums the violations.
+
+    ``compiler_options`` go to ``jax.jit`` (tests pass a fast-compile option).
+    """
     step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     check = jax.vmap(scene_violations)
 
@@ -70,7 +74,7 @@ def make_chunk(env, params, num_envs: int, chunk: int):
         }
         return (state, totals), None
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=compiler_options)
     def run(state, totals, key):
         (state, totals), _ = jax.lax.scan(body, (state, totals), jax.random.split(key, chunk))
         return state, totals

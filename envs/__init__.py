@@ -11,9 +11,14 @@ import dataclasses
 from typing import Any
 
 import jax.numpy as jnp
-import numpy as np
 
-from envs.highway.config import BEVConfig, EnvParams, HighwayConfig, default_params
+from envs.highway.config import (
+    BEVConfig,
+    EnvParams,
+    HighwayConfig,
+    default_params,
+    validate_params,
+)
 from envs.highway.env import HighwayEnv
 from envs.highway.state import Ego, EnvState, Traffic
 from envs.road import Road
@@ -33,6 +38,7 @@ __all__ = [
     "Wrapper",
     "make",
     "registered",
+    "validate_params",
 ]
 
 _ENVS = {"highway": (HighwayEnv, HighwayConfig)}
@@ -76,8 +82,6 @@ def make(name: str, config: HighwayConfig | None = None, **overrides: Any) -> tu
         cfg_over["bev"] = dataclasses.replace(base_bev, **cfg_over["bev"])
     config = dataclasses.replace(config or config_cls(), **cfg_over)
     values = {k: v for k, v in overrides.items() if k in param_fields}
-    for k, v in values.items():
-        if not np.all(np.isfinite(np.asarray(v, np.float64))):
-            raise ValueError(f"Parameter {k} must be finite, got {v!r}.")
+    validate_params(EnvParams().replace(**values))  # types, ranges, float32 overflow
     params = default_params().replace(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
     return env_cls(config), params

@@ -51,29 +51,65 @@ def bicycle_step(config: HighwayConfig, ego: Ego, action: jax.Array) -> Ego:
     )
 
 
+# Largest per-axis displacement considered before the speed limit applies (m): keeps the squared
+# norm far from float32 overflow while preserving the direction of any realistic target.
+_MAX_TARGET_OFFSET_M = 1e4
+_REACH_TOLERANCE = 1e-4
+
+
+def sanitize_target(config: HighwayConfig, ego: Ego, position: jax.Array) -> jax.Array:
+    """Map any target position to one the ego can reach in one ``dt``.
+
+    As ``sanitize_action`` for actions: a NaN coordinate keeps the ego's current one, ±inf and
+    far targets are clipped so that the displacement is at most ``ego_max_speed * dt`` (its
+    direction kept). A non-finite or unreachable target therefore never reaches the state.
+
+    Args:
+        config: static config (dt, ego speed limit).
+        ego: current ego state.
+        position: (2,) world position in m.
+
+    Returns:
+        (2,) float32 finite world position within ``ego_max_speed * dt`` of the ego.
+    """
+    here = jnp.stack([ego.x, ego.y]).astype(jnp.float32)
+    position = jnp.asarray(position, jnp.float32)
+    delta = position - here
+    big = _MAX_TARGET_OFFSET_M
+    delta = jnp.clip(jnp.nan_to_num(delta, nan=0.0, posinf=big, neginf=-big), -big, big)
+    dist = jnp.sqrt(jnp.sum(delta**2))
+    reach = jnp.float32(config.ego_max_speed * config.dt)
+    # Reachable targets pass unchanged (bit for bit); the tolerance absorbs float32 rounding of
+    # a skill moving exactly at the speed limit.
+    far = dist > reach * (1.0 + _REACH_TOLERANCE)
+    clipped = here + delta * (reach / jnp.maximum(dist, 1e-30))
+    kept = jnp.where(jnp.isnan(position), here, position)
+    return jnp.where(far, clipped, kept)
+
+
 def follow_pose(config: HighwayConfig, ego: Ego, position: jax.Array) -> Ego:
     """Move the ego to ``position`` in one step, as the original executes skills.
 
-    The heading is the direction of the displacement (kept when the displacement is below 1 mm),
-    the speed is displacement / dt and the acceleration the change of that speed over dt.
-    Non-finite positions leave the ego where it is.
+    The target is first sanitised (``sanitize_target``: NaN coordinates keep the ego's, the
+    displacement is at most ``ego_max_speed * dt``). The heading is the direction of the
+    displacement (kept when the displacement is below 1 mm), the speed is displacement / dt,
+    within [0, ego_max_speed], and the acceleration the change of that speed over dt.
 
     Args:
-        config: static config (dt).
+        config: static config (dt, ego speed limit).
         ego: current ego state.
         position: (2,) world position in m.
 
     Returns:
         The next ego state.
     """
-    position = jnp.asarray(position, jnp.float32)
+    position = sanitize_target(config, ego, position)
     here = jnp.stack([ego.x, ego.y])
-    position = jnp.where(jnp.all(jnp.isfinite(position)), position, here)
     delta = position - here
     dist = jnp.sqrt(jnp.sum(delta**2) + 1e-12)
     moved = dist > 1e-3
     heading = jnp.where(moved, jnp.arctan2(delta[1], delta[0]), ego.heading)
-    speed = jnp.where(moved, dist, 0.0) / config.dt
+    speed = jnp.clip(jnp.where(moved, dist, 0.0) / config.dt, 0.0, config.ego_max_speed)
     return Ego(
         x=position[0],
         y=position[1],

@@ -39,6 +39,12 @@ def idm_acceleration(
     ``a = a_max [1 - (v / v0)^δ - (s* / s)^2]`` with the desired gap
     ``s* = s0 + max(0, v T + v Δv / (2 sqrt(a_max b)))``.
 
+    Gaps are bumper to bumper, as in Treiber's formulation. highway-env measures the gap centre
+    to centre and compares it with a 10 m "distance wanted" plus ``v T`` for its 5 m cars; the
+    two agree at standstill (5 m jam distance = 10 m centre to centre minus one 5 m length) but
+    not in motion, where highway-env's interaction term ``(s*/s)²`` is evaluated on a longer
+    ``s`` and a longer ``s*``, and not for other body lengths.
+
     Args:
         speed: v, m/s.
         desired_speed: v0, m/s (values below 0.1 m/s are treated as 0.1).
@@ -81,7 +87,9 @@ def mobil_accepts(
     """MOBIL lane-change decision (Kesting, Treiber and Helbing, 2007), symmetric rule.
 
     Safety: the new follower's acceleration after the change must be ≥ ``-safe_braking``.
-    Incentive: ``a_self' - a_self + p [(a_nf' - a_nf) + (a_of' - a_of)] > gain_threshold``.
+    Incentive: ``a_self' - a_self + p [(a_nf' - a_nf) + (a_of' - a_of)] > gain_threshold``,
+    strictly (highway-env accepts a gain equal to the threshold; with continuous accelerations
+    the two differ only on a set of measure zero).
     Primes are accelerations after the change; ``nf`` is the follower in the target lane and
     ``of`` the follower in the current lane. All accelerations in m/s².
 

@@ -42,11 +42,15 @@ import numpy as np
 import envs
 from asap_jax.agents.ppo import PPOConfig, make_ppo
 from asap_jax.agents.sac import make_sac
+from asap_jax.files import FileValidationError
 from asap_jax.skill_env import SkillEnv
 from asap_jax.train import TrainConfig, evaluate, run
+from envs import validation
 from experiments import report
 from experiments.pipeline import (
     Context,
+    RunDirError,
+    StageInterrupted,
     build_context,
     double_init,
     stage_actor,
@@ -149,6 +153,12 @@ class Budget:
     pipeline: PipelineConfig
     ppo: PPOConfig
     ppo_min_rollout: int = 256
+
+    def __post_init__(self):
+        validation.check_choice("Budget", "name", self.name, BUDGETS)
+        validation.check_type("Budget", "pipeline", self.pipeline, PipelineConfig)
+        validation.check_type("Budget", "ppo", self.ppo, PPOConfig)
+        validation.check_int("Budget", "ppo_min_rollout", self.ppo_min_rollout, lo=1)
 
     @property
     def base_horizon(self) -> int:
@@ -935,6 +945,21 @@ def main(argv: list[str] | None = None) -> int:
     except OutDirError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except (RunDirError, FileValidationError, MemoryError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as err:
+        # A prior stage (e.g. critic pretraining) stopped: its checkpoint is saved, its
+        # artifact not written.
+        if isinstance(err, StageInterrupted):
+            print(err, file=sys.stderr)
+        else:
+            print(
+                "interrupted; finished methods and stages are kept; rerun with --resume to "
+                "continue",
+                file=sys.stderr,
+            )
+        return 130
     if payload is None:
         return 130
     print(

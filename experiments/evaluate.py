@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import jax
 import numpy as np
 
 from asap_jax import checkpoint as ckpt
+from asap_jax.files import FileValidationError, read_json
 from asap_jax.train import TrainConfig, make_train
 from experiments.pipeline import (
     SUMMARY_NAMES,
@@ -27,7 +27,7 @@ from experiments.pipeline import (
     summarise,
     write_json,
 )
-from experiments.presets import PipelineConfig, preset
+from experiments.presets import PRESETS, PipelineConfig, preset
 
 
 def load_config(run_dir: Path) -> PipelineConfig:
@@ -35,7 +35,9 @@ def load_config(run_dir: Path) -> PipelineConfig:
     path = run_dir / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} has no config.json: is it an experiments.highway run?")
-    saved = json.loads(path.read_text())
+    saved = read_json(path, dict)
+    if saved.get("preset") not in PRESETS:
+        raise FileValidationError(f"{path} names no known preset ({saved.get('preset')!r}).")
     base = preset(saved["preset"])
     changes = {}
     for f in dataclasses.fields(base):
@@ -59,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="write the results as JSON here")
     p.add_argument("--gif", default=None, help="draw one episode into this GIF")
     args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error(f"--episodes must be an integer >= 1, got {args.episodes}.")
+    if not 0 <= args.seed < 2**31:
+        p.error(f"--seed must be an integer in [0, 2**31 - 1], got {args.seed}.")
     run_dir = Path(args.run)
     try:
         cfg = load_config(run_dir)
@@ -66,7 +72,12 @@ def main(argv: list[str] | None = None) -> int:
         if latest is None:
             raise FileNotFoundError(f"{run_dir / args.stage} holds no checkpoint to evaluate.")
         ctx = build_context(
-            cfg, run_dir / ".evaluate", resume=True, progress=False, log=lambda *_: None
+            cfg,
+            run_dir / ".evaluate",
+            resume=True,
+            progress=False,
+            log=lambda *_: None,
+            check_memory=False,  # no training stage runs here
         )
     except (FileNotFoundError, ValueError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -75,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     keys = jax.numpy.stack([jax.random.key(i) for i in range(cfg.num_seeds)])
     template = jax.vmap(trainer.init)(keys)
     try:
-        state, _ = ckpt.load_checkpoint(latest, template)
+        # The newest checkpoint that loads (a corrupt newest one is reported and skipped).
+        state, _, latest, _ = ckpt.restore_latest(latest.parent, template)
     except ckpt.CheckpointError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

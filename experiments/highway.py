@@ -4,7 +4,7 @@ Stages: (1) expert demonstrations in control space, (2) skill recovery of every 
 (3) actor pretraining, (4) critic pretraining with the actor frozen, (5) SAC over skills from
 both pretrained networks, (6) held-out evaluation with ``summary.json``, learning curves and a
 GIF. Every stage caches its artifact in ``--run-dir``; a rerun with ``--resume`` skips finished
-stages and continues an interrupted one (Ctrl-C saves a checkpoint first).
+stages and continues an interrupted one (Ctrl-C saves a checkpoint first and exits with 130).
 """
 
 from __future__ import annotations
@@ -16,7 +16,15 @@ import time
 
 import jax
 
-from experiments.pipeline import SUMMARY_NAMES, RunDirError, build_context, run_pipeline
+from asap_jax.files import FileValidationError
+from envs.validation import NonFiniteLossError
+from experiments.pipeline import (
+    SUMMARY_NAMES,
+    RunDirError,
+    build_context,
+    interruption_message,
+    run_pipeline,
+)
 from experiments.presets import PRESETS, preset
 
 
@@ -167,13 +175,29 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     run_dir = args.run_dir or f"runs/highway-{cfg.preset}"
     start = time.perf_counter()
+    print(f"asap-jax: {cfg.preset} preset on {jax.default_backend()}, run dir {run_dir}")
+    ctx = None
     try:
+        # Every start-up check (run dir, settings, memory) comes before config.json is written,
+        # so a refused command leaves nothing that blocks the corrected one.
         ctx = build_context(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
-    except RunDirError as err:
+    except (RunDirError, ValueError, MemoryError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"asap-jax: {cfg.preset} preset on {jax.default_backend()}, run dir {run_dir}")
-    summary = run_pipeline(ctx)
+    except KeyboardInterrupt as err:
+        print(interruption_message(ctx, err), file=sys.stderr)
+        return 130
+    try:
+        summary = run_pipeline(ctx)
+    except KeyboardInterrupt as err:
+        print(interruption_message(ctx, err), file=sys.stderr)
+        return 130
+    except FileValidationError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except NonFiniteLossError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     print_table(summary)
     print(f"done in {time.perf_counter() - start:.0f} s; summary in {run_dir}/summary.json")
     return 0

@@ -10,8 +10,18 @@ Stages and their artifacts in ``run_dir``:
     6 evaluate   summary.json, learning_curves.png, episode_*.gif
 
 A stage whose artifact exists is skipped, so a rerun (or ``--resume``) continues where the run
-stopped; the two training stages resume from their own checkpoints. ``config.json`` holds the
-pipeline configuration, and a resume with a different one is refused.
+stopped; the training stages (the RL expert, critic pretraining, ASAP-RL) resume from their own
+checkpoints. An artifact is written atomically and only once its stage has finished: a stage
+stopped by SIGINT/SIGTERM saves a training checkpoint, writes no artifact and raises
+``StageInterrupted``. Every cached file is validated when it is read (format, shapes against
+this run's networks and skills, the fingerprint of the configuration that made it) and refused
+with its path otherwise.
+
+``config.json`` holds the pipeline configuration. It is written only after the configuration,
+the environment, the agent and the memory every stage needs (``experiments.memory``) have been
+checked, so a command that fails at start-up leaves nothing behind; a run directory holding
+only ``config.json`` (no stage wrote anything) is taken over by the next command, and a resume
+of a run with work in it under a different configuration is refused with the differences.
 """
 
 from __future__ import annotations
@@ -31,18 +41,52 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from asap_jax import checkpoint as ckpt
 from asap_jax import demos as demos_lib
 from asap_jax import skills
+from asap_jax.agents.replay import available_memory_bytes
 from asap_jax.agents.sac import SAC, make_sac
+from asap_jax.files import (
+    READ_ERRORS,
+    FileValidationError,
+    canonical,
+    check_fingerprint,
+    config_diff,
+    fingerprint,
+    load_params,
+    read_json,
+)
 from asap_jax.priors import pretrain_actor
 from asap_jax.skill_env import SkillEnv
 from asap_jax.train import TrainConfig, run
+from experiments import memory
 from experiments.presets import PipelineConfig
 from experiments.report import METRIC_TITLES, METRICS
+
+RECOVERED_FORMAT_VERSION = 1
 
 
 class RunDirError(RuntimeError):
     """The run directory belongs to another configuration or is unusable."""
+
+
+class StageInterrupted(KeyboardInterrupt):
+    """A training stage stopped on SIGINT/SIGTERM after saving a checkpoint.
+
+    Its artifact was not written; ``--resume`` continues the stage from the checkpoint.
+
+    Attributes:
+        stage: the stage's name.
+        checkpoint_dir: where its checkpoint is.
+    """
+
+    def __init__(self, stage: str, checkpoint_dir: Path):
+        super().__init__(
+            f"interrupted during {stage}; checkpoint saved in {checkpoint_dir}; rerun with "
+            "--resume to continue"
+        )
+        self.stage = stage
+        self.checkpoint_dir = checkpoint_dir
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -61,15 +105,10 @@ def to_jsonable(value: Any) -> Any:
     return value
 
 
-def write_json(path: Path, payload: Any) -> None:
-    """Write JSON atomically."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(to_jsonable(payload), indent=2))
-    os.replace(tmp, path)
-
-
 def write_bytes(path: Path, data: bytes) -> None:
-    """Write bytes atomically (temp file, fsync, rename)."""
+    """Write bytes atomically (temp file, fsync, rename): a crash leaves the old file or none,
+    never a truncated one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         f.write(data)
@@ -78,14 +117,177 @@ def write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def read_params(path: Path, template: Any) -> Any:
-    """Network parameters saved by ``write_bytes(flax.serialization.to_bytes(...))``."""
+def write_json(path: Path, payload: Any) -> None:
+    """Write JSON atomically (temp file, fsync, rename)."""
+    write_bytes(path, json.dumps(to_jsonable(payload), indent=2).encode())
+
+
+def read_params(path: Path, template: Any, what: str = "network") -> Any:
+    """Network parameters saved by ``write_bytes(flax.serialization.to_bytes(...))``, checked
+    against ``template`` (tree structure, every leaf's shape and dtype).
+
+    Raises:
+        FileValidationError: naming the file and the first mismatching leaf (e.g. a network of
+            another width), or saying that it is truncated or not a network file.
+    """
+    return load_params(path, template, what=what)
+
+
+def demos_sections(cfg: PipelineConfig) -> dict[str, Any]:
+    """The settings ``demos.npz`` depends on (stored as its fingerprint)."""
+    sections: dict[str, Any] = {
+        "env": cfg.env,
+        "seed": cfg.seed,
+        "horizon": cfg.horizon,
+        "expert": cfg.expert,
+        "demo_episodes": cfg.demo_episodes,
+        "demo_max_steps": cfg.demo_max_steps,
+        "demo_successful_only": cfg.demo_successful_only,
+    }
+    if cfg.expert == "rule":
+        sections["rule_expert"] = cfg.rule_expert
+    else:
+        sections.update(expert_train=cfg.expert_train or cfg.train, sac=cfg.sac, skill=cfg.skill)
+    return canonical(to_jsonable(sections))
+
+
+def recovery_sections(cfg: PipelineConfig, action_size: int) -> dict[str, Any]:
+    """The settings ``recovered.npz`` depends on (stored as its fingerprint)."""
+    return canonical(
+        to_jsonable(
+            {
+                "demos": demos_sections(cfg),
+                "skill": cfg.skill,
+                "action_size": action_size,
+                "recovery": cfg.recovery,
+                "recovery_batch": cfg.recovery_batch,
+            }
+        )
+    )
+
+
+def write_recovered(path: Path, data: dict[str, np.ndarray], sections: dict[str, Any]) -> None:
+    """``recovered.npz`` atomically, with its format version and configuration fingerprint."""
+    meta = {
+        "format_version": RECOVERED_FORMAT_VERSION,
+        "fingerprint": fingerprint(sections),
+        "config": sections,
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **data, meta=np.asarray(json.dumps(meta)))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_recovered(
+    path: Path,
+    sections: dict[str, Any],
+    *,
+    action_size: int,
+    skill: str,
+    demos: demos_lib.Demonstrations,
+) -> dict[str, np.ndarray]:
+    """``recovered.npz``, validated against this run: arrays and shapes (``action_size``
+    parameters per segment, segments inside ``demos``), format version and fingerprint.
+
+    Raises:
+        FileValidationError: naming the file, what is wrong and what to delete.
+    """
+    redo = "recover the skills again"
     try:
-        return flax.serialization.from_bytes(template, path.read_bytes())
-    except Exception as err:  # msgpack and structure errors alike mean "not these networks"
-        raise RunDirError(
-            f"{path} does not hold parameters of this network ({err}); delete it to redo the stage."
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+    except READ_ERRORS as err:
+        raise FileValidationError(
+            f"{path} is not a readable recovery file ({type(err).__name__}: {err}); it is "
+            f"truncated or corrupt: delete it to {redo}."
         ) from err
+    missing = [k for k in ("episode", "index", "action", "error") if k not in data]
+    if missing:
+        raise FileValidationError(
+            f"{path} lacks the arrays {', '.join(missing)}: it is not a recovery file; delete "
+            f"it to {redo}."
+        )
+    action = data["action"]
+    m = len(data["episode"])
+    if action.ndim != 2 or action.dtype.kind != "f" or action.shape[0] != m:
+        raise FileValidationError(
+            f"{path}: action is {action.dtype}{list(action.shape)}, expected float ({m}, "
+            f"{action_size}); delete it to {redo}."
+        )
+    if action.shape[1] != action_size:
+        raise FileValidationError(
+            f"{path} holds {action.shape[1]}-parameter skills, but this run's {skill!r} skills "
+            f"have {action_size} parameters: it was made by another configuration. Delete it "
+            f"to {redo}."
+        )
+    for name in ("index", "error"):
+        if data[name].shape != (m,):
+            raise FileValidationError(
+                f"{path}: {name} has shape {data[name].shape}, expected ({m},); delete it to "
+                f"{redo}."
+            )
+    num_scenes = jax.tree_util.tree_leaves(demos.scenes)[0].shape[1]
+    if m and (
+        data["episode"].min() < 0
+        or data["episode"].max() >= demos.num_episodes
+        or data["index"].min() < 0
+        or data["index"].max() >= num_scenes
+    ):
+        raise FileValidationError(
+            f"{path} refers to segments outside this run's demonstrations ({demos.num_episodes} "
+            f"episodes of {num_scenes} skills): it belongs to other demonstrations. Delete it "
+            f"to {redo}."
+        )
+    if "meta" not in data:
+        raise FileValidationError(
+            f"{path} was written by an older version of asap-jax (no format version or "
+            f"configuration fingerprint); delete it to {redo}."
+        )
+    try:
+        meta = json.loads(str(data.pop("meta")))
+    except (ValueError, TypeError) as err:
+        raise FileValidationError(f"{path} has unreadable metadata ({err}); delete it.") from err
+    if not isinstance(meta, dict) or meta.get("format_version") != RECOVERED_FORMAT_VERSION:
+        version = meta.get("format_version") if isinstance(meta, dict) else None
+        raise FileValidationError(
+            f"{path} has format version {version!r}; this asap-jax reads version "
+            f"{RECOVERED_FORMAT_VERSION}. Delete it to {redo}."
+        )
+    check_fingerprint(path, meta, sections, redo=redo)
+    return data
+
+
+def _stage_work(run_dir: Path) -> list[str]:
+    """What in ``run_dir`` some stage produced: every file but ``config.json`` (and temp
+    files), and every folder holding a checkpoint or a file other than the logs a training run
+    writes when it starts."""
+    if not run_dir.is_dir():
+        return []
+    work = []
+    for entry in sorted(run_dir.iterdir()):
+        if entry.name == "config.json" or entry.name.endswith(".tmp"):
+            continue
+        if entry.is_dir():
+            if ckpt.list_checkpoints(entry / "checkpoints") or any(
+                p.name not in ("metrics.jsonl", "tb", "checkpoints") for p in entry.iterdir()
+            ):
+                work.append(entry.name + "/")
+        else:
+            work.append(entry.name)
+    return work
+
+
+def _unfinished_chunks(ckpt_dir: Path, num_chunks: int) -> int | None:
+    """Chunks of the newest checkpoint in ``ckpt_dir`` if fewer than ``num_chunks``, else None
+    (no checkpoint, or a finished run)."""
+    latest = ckpt.latest_checkpoint(ckpt_dir)
+    if latest is None:
+        return None
+    done = int(latest.name.removeprefix("chunk_"))
+    return done if done < num_chunks else None
 
 
 @dataclasses.dataclass
@@ -101,6 +303,8 @@ class Context:
     progress: bool
     log: Callable[[str], None]
     timings: dict[str, float]
+    stage: str = "start-up"  # the stage running now (for the interrupt message)
+    stage_dir: Path | None = None  # its training folder, if it has checkpoints
 
     @functools.cached_property
     def train_env(self) -> Any:
@@ -116,37 +320,132 @@ def build_context(
     resume: bool,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    check_memory: bool = True,
+    available_memory: int | None = None,
 ) -> Context:
-    """Create (or reopen with ``resume``) the run directory and build env and agent."""
+    """Create (or reopen with ``resume``) the run directory and build env and agent.
+
+    Everything that can fail at start-up is checked before ``config.json`` is written: the run
+    directory, the environment, skill and agent settings, and the memory every stage still to
+    run needs (one line per stage is logged). A directory holding only ``config.json`` (a
+    command that failed before its first stage) is taken over.
+
+    Args:
+        config: the pipeline configuration.
+        run_dir: the run directory.
+        resume: continue the run in ``run_dir``.
+        progress: progress bars in the training stages.
+        log: where messages go.
+        check_memory: refuse a run whose stages do not fit in memory.
+        available_memory: free bytes to check against (default: measured).
+
+    Raises:
+        RunDirError: ``run_dir`` holds another run (with the differences and what to delete).
+        ValueError: invalid environment, skill or agent settings.
+        MemoryError: some stage does not fit (every stage's need is listed).
+    """
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
-    config_json = to_jsonable(config)
+    config_json = canonical(to_jsonable(config))
+    work = _stage_work(run_dir)
+    taking_over = False
     if config_path.exists():
-        saved = json.loads(config_path.read_text())
-        if not resume:
-            raise RunDirError(
-                f"{run_dir} already holds a run; pass --resume to continue it or choose another "
-                "--run-dir."
-            )
-        if saved != config_json:
-            diff = sorted(
-                k for k in set(saved) | set(config_json) if saved.get(k) != config_json.get(k)
-            )
-            raise RunDirError(
-                f"{run_dir} holds a run with a different configuration (differs in: "
-                f"{', '.join(diff)}); resume it with the same options or use another --run-dir."
-            )
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_json(config_path, config_json)
+        if not work:
+            taking_over = True  # a command that failed before its first stage left it
+        else:
+            try:
+                saved = read_json(config_path, dict)
+            except FileValidationError as err:
+                raise RunDirError(
+                    f"{err} It describes the run in {run_dir} ({', '.join(work)}); delete "
+                    f"{run_dir} to start over or choose another --run-dir."
+                ) from err
+            if not resume:
+                raise RunDirError(
+                    f"{run_dir} already holds a run ({', '.join(work)}); pass --resume to "
+                    f"continue it, choose another --run-dir, or delete {run_dir} to start over."
+                )
+            if saved != config_json:
+                diff = config_diff(saved, config_json, where="config.json")
+                raise RunDirError(
+                    f"{run_dir} holds a run with a different configuration (differs in: "
+                    + ", ".join(sorted({d.split(":")[0].split(".")[0] for d in diff}))
+                    + "):\n  "
+                    + "\n  ".join(diff)
+                    + f"\nResume it with the same options, use another --run-dir, or delete "
+                    f"{run_dir} (it holds {', '.join(work)}) to start over."
+                )
     env, env_params = envs.make("highway", **config.env)
     skill_env = SkillEnv(env, skill=config.skill, horizon=config.horizon)
     obs_shape = tuple(env.observation_shape)
     sac = make_sac(config.sac, obs_shape, env.observation_dtype, skill_env.action_size)
+    needs = [
+        n
+        for n in memory.needs_of(config, env, env_params, skill_env.action_size)
+        if not _stage_finished(run_dir, n.stage)
+    ]
+    if needs:
+        if available_memory is None:
+            available, where = available_memory_bytes()
+        else:
+            available, where = available_memory, "memory (as given)"
+        for line in memory.describe(needs, available, where):
+            log(line)
+        if check_memory:
+            memory.check_needs(needs, available=available, where=where)
+    if taking_over:
+        saved_text = config_path.read_bytes()
+        try:
+            differs = json.loads(saved_text) != config_json
+        except READ_ERRORS:
+            differs = True
+        if differs:
+            log(
+                f"{config_path}: replaced: it was left by a command that failed before its "
+                "first stage (no stage had written anything)"
+            )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(config_path, config_json)
     timings = {}
     timing_path = run_dir / "timings.json"
     if timing_path.exists():
-        timings = json.loads(timing_path.read_text())
+        try:
+            timings = read_json(timing_path, dict)
+        except FileValidationError as err:
+            log(f"warning: {err} (wall clocks start again from 0)")
     return Context(config, run_dir, env, env_params, skill_env, sac, progress, log, timings)
+
+
+def _stage_finished(run_dir: Path, stage: str) -> bool:
+    """Whether ``stage``'s artifact is in ``run_dir`` (it will be read, not recomputed)."""
+    artifacts = {
+        "expert_rl": ("demos.npz",),
+        "demos": ("demos.npz",),
+        "recovery": ("recovered.npz",),
+        "actor": ("actor.msgpack",),
+        "critic": ("critic.msgpack",),
+        "asap_rl": ("asap_rl/final.msgpack", "asap_rl/history.json"),
+        "evaluate": ("summary.json",),
+    }[stage]
+    return all((run_dir / a).is_file() for a in artifacts)
+
+
+def interruption_message(ctx: Context | None, err: KeyboardInterrupt) -> str:
+    """One line for a stopped pipeline: the stage, where its checkpoint is, how to go on."""
+    if isinstance(err, StageInterrupted):
+        return str(err)
+    stage = ctx.stage if ctx is not None else "start-up"
+    if ctx is not None and ctx.stage_dir is not None:
+        latest = ckpt.latest_checkpoint(ctx.stage_dir / "checkpoints")
+        if latest is not None:
+            return (
+                f"interrupted during {stage}; its newest checkpoint is {latest}; rerun with "
+                "--resume to continue"
+            )
+    return (
+        f"interrupted during {stage}; nothing of this stage was saved (finished stages are "
+        "kept); rerun with --resume to continue"
+    )
 
 
 def _timed(ctx: Context, stage: str, fn: Callable[[], Any]) -> Any:
@@ -176,14 +475,34 @@ def _train_config(base: TrainConfig, updates: int) -> TrainConfig:
 
 
 def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
-    """Stage 1: expert demonstrations in control space."""
+    """Stage 1: expert demonstrations in control space.
+
+    Raises:
+        StageInterrupted: the RL expert's training was stopped (its checkpoint is saved, no
+            demonstrations are written).
+    """
+    cfg = ctx.config
     path = ctx.run_dir / "demos.npz"
+    expert_dir = ctx.run_dir / "expert_rl"
+    expert_train = cfg.expert_train or cfg.train
+    ctx.stage, ctx.stage_dir = "demonstrations", None
+    if cfg.expert == "rl":
+        ctx.stage, ctx.stage_dir = "RL expert training", expert_dir
     template = ctx.env.reset_state(jax.random.PRNGKey(0), ctx.env_params)
-    if path.exists():
-        demos = demos_lib.load(path, template)
+    sections = demos_sections(cfg)
+    unfinished = None
+    if cfg.expert == "rl":
+        unfinished = _unfinished_chunks(expert_dir / "checkpoints", expert_train.num_chunks)
+    if path.exists() and unfinished is not None:
+        ctx.log(
+            f"[1/6] demonstrations: {path.name} was written after an interrupted RL expert "
+            f"(checkpoint after chunk {unfinished} of {expert_train.num_chunks}); ignoring it "
+            "and continuing the expert's training"
+        )
+    elif path.exists():
+        demos = demos_lib.load(path, template, config=sections)
         ctx.log(f"[1/6] demonstrations: cached {path.name} ({demos.num_episodes} episodes)")
         return demos
-    cfg = ctx.config
     key = jax.random.PRNGKey(cfg.seed + 1)
 
     def collect():
@@ -198,17 +517,19 @@ def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
                 expert=cfg.rule_expert,
             )
         # The paper's RL expert: skill-space SAC without priors, rolled out deterministically.
-        train_cfg = cfg.expert_train or cfg.train
-        state, _ = run(
-            train_cfg,
+        state, history = run(
+            expert_train,
             ctx.train_env,
             ctx.env_params,
             ctx.sac,
             key=jax.random.PRNGKey(cfg.seed + 11),
-            run_dir=ctx.run_dir / "expert_rl",
+            run_dir=expert_dir,
             resume=True,
             progress=ctx.progress,
         )
+        if history.interrupted:
+            raise StageInterrupted("RL expert training", expert_dir / "checkpoints")
+        ctx.stage, ctx.stage_dir = "demonstrations (RL expert roll-outs)", None
         return demos_lib.collect_skill_agent(
             ctx.skill_env,
             ctx.env_params,
@@ -231,19 +552,21 @@ def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
                 "no successful expert episode to learn from; train the expert longer "
                 "(expert_train) or use --expert rule."
             )
-    demos_lib.save(demos, path)
+    demos_lib.save(demos, path, config=sections)
     return demos
 
 
 def stage_recovery(ctx: Context, demos: demos_lib.Demonstrations) -> dict[str, np.ndarray]:
     """Stage 2: recover θ for every demonstration segment (batched, jitted)."""
     path = ctx.run_dir / "recovered.npz"
+    cfg = ctx.config
+    ctx.stage, ctx.stage_dir = "recovery", None
+    action_size = ctx.skill_env.action_size
+    sections = recovery_sections(cfg, action_size)
     if path.exists():
-        with np.load(path) as f:
-            data = {k: f[k] for k in f.files}
+        data = read_recovered(path, sections, action_size=action_size, skill=cfg.skill, demos=demos)
         ctx.log(f"[2/6] recovery: cached {path.name} ({len(data['action'])} segments)")
         return data
-    cfg = ctx.config
 
     def recover_all():
         seg = demos_lib.segments(demos)
@@ -307,10 +630,7 @@ def stage_recovery(ctx: Context, demos: demos_lib.Demonstrations) -> dict[str, n
         f"mean {stats['error_mean_m']:.3f} m, median {stats['error_median_m']:.3f} m, "
         f"p95 {stats['error_p95_m']:.3f} m"
     )
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **data)
-    os.replace(tmp, path)
+    write_recovered(path, data, sections)
     return data
 
 
@@ -336,10 +656,12 @@ def demo_observations(ctx: Context, demos: demos_lib.Demonstrations, data: dict)
 def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> Any:
     """Stage 3: pretrain the actor on D_θ (paper Eq. 2)."""
     path = ctx.run_dir / "actor.msgpack"
+    ctx.stage, ctx.stage_dir = "actor pretraining", None
     template = fresh_actor(ctx, 3)
     if path.exists():
+        params = read_params(path, template, "actor network")
         ctx.log(f"[3/6] actor pretraining: cached {path.name}")
-        return read_params(path, template)
+        return params
 
     def train():
         obs = demo_observations(ctx, demos, data)
@@ -367,18 +689,31 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
 
     The frozen actor collects D'_θ in the environment; only the critics (and their targets)
     learn, for ``critic_pretrain_updates`` updates (the original: 4000).
+
+    Raises:
+        StageInterrupted: training was stopped; its checkpoint is in ``critic/checkpoints``
+            and ``critic.msgpack`` is not written.
     """
     path = ctx.run_dir / "critic.msgpack"
     cfg = ctx.config
+    stage_dir = ctx.run_dir / "critic"
+    ctx.stage, ctx.stage_dir = "critic pretraining", stage_dir
     fresh = ctx.sac.init(jax.random.PRNGKey(cfg.seed + 4))
     template = {"critic": fresh.critic_params, "target": fresh.target_critic_params}
-    if path.exists():
+    train_cfg = _train_config(cfg.critic_train, cfg.critic_pretrain_updates)
+    unfinished = _unfinished_chunks(stage_dir / "checkpoints", train_cfg.num_chunks)
+    if path.exists() and unfinished is not None:
+        ctx.log(
+            f"[4/6] critic pretraining: {path.name} was written by an interrupted run "
+            f"(checkpoint after chunk {unfinished} of {train_cfg.num_chunks}); ignoring it and "
+            "continuing the training"
+        )
+    elif path.exists():
+        saved = read_params(path, template, "critic networks")
         ctx.log(f"[4/6] critic pretraining: cached {path.name}")
-        saved = read_params(path, template)
         return saved["critic"], saved["target"]
     frozen_cfg = dataclasses.replace(cfg.sac, freeze_actor_updates=cfg.critic_pretrain_updates)
     frozen = make_sac(frozen_cfg, ctx.sac.obs_shape, ctx.sac.obs_dtype, ctx.sac.action_size)
-    train_cfg = _train_config(cfg.critic_train, cfg.critic_pretrain_updates)
     init = frozen.init_from(jax.random.PRNGKey(cfg.seed + 4), actor_params=actor_params)
 
     def train():
@@ -388,20 +723,23 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
             ctx.env_params,
             frozen,
             key=jax.random.PRNGKey(cfg.seed + 4),
-            run_dir=ctx.run_dir / "critic",
+            run_dir=stage_dir,
             resume=True,
             init_state=init,
             progress=ctx.progress,
         )
 
     state, history = _timed(ctx, "critic_pretrain", train)
+    if history.interrupted:
+        raise StageInterrupted("critic pretraining", stage_dir / "checkpoints")
     losses = [r.get("train/critic_loss") for r in history.records]
     losses = [x for x in losses if x is not None]
     if losses:
         ctx.log(f"[4/6] critic pretraining: TD loss {losses[0]:.3f} -> {losses[-1]:.3f}")
     params = {"critic": state.agent.critic_params, "target": state.agent.target_critic_params}
-    write_bytes(path, flax.serialization.to_bytes(params))
     write_json(ctx.run_dir / "critic_history.json", history.records)
+    # Written last: its presence marks the stage as finished.
+    write_bytes(path, flax.serialization.to_bytes(params))
     return params["critic"], params["target"]
 
 
@@ -423,6 +761,9 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
         ``(actor_params, history_records)``: the final actors (leading seed axis) and the
         per-chunk records. A finished stage is cached in ``<name>/final.msgpack`` and
         ``<name>/history.json``; an interrupted one resumes from its checkpoints.
+
+    Raises:
+        StageInterrupted: training was stopped; its checkpoint is in ``<name>/checkpoints``.
     """
     cfg = ctx.config
     seeds = [cfg.seed + 100 + i for i in range(cfg.num_seeds)]
@@ -431,9 +772,17 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
     template = jax.vmap(lambda k: ctx.sac.init(k).actor_params)(
         jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
     )
+    ctx.stage, ctx.stage_dir = name, ctx.run_dir / name
     if final_path.exists() and history_path.exists():
+        params = read_params(final_path, template, f"{name} actor networks")
+        records = read_json(history_path, list)
+        if not all(isinstance(r, dict) and "env_steps" in r for r in records):
+            raise FileValidationError(
+                f"{history_path} does not hold training records (dicts with env_steps); delete "
+                f"it and {final_path} to redo the stage's end from its checkpoint."
+            )
         ctx.log(f"[5/6] {name}: cached {final_path.parent.name}/{final_path.name}")
-        return read_params(final_path, template), json.loads(history_path.read_text())
+        return params, records
 
     def train():
         return run(
@@ -450,12 +799,13 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
 
     state, history = _timed(ctx, name, train)
     if history.interrupted:
-        raise KeyboardInterrupt(f"{name} interrupted; rerun with --resume to continue")
+        raise StageInterrupted(name, ctx.run_dir / name / "checkpoints")
     ctx.log(
         f"[5/6] {name}: {len(history.records)} chunks, "
         f"{history.records[-1]['env_steps'] if history.records else 0:,} skill steps per seed"
     )
     write_json(history_path, history.records)
+    # Written last: with history.json, its presence marks the stage as finished.
     write_bytes(final_path, flax.serialization.to_bytes(state.agent.actor_params))
     return state.agent.actor_params, history.records
 
@@ -563,9 +913,25 @@ def stage_evaluate(
     """Stage 6: held-out evaluation, summary.json, learning curves and a GIF (cached)."""
     cfg = ctx.config
     summary_path = ctx.run_dir / "summary.json"
+    ctx.stage, ctx.stage_dir = "evaluation", None
+    config_fp = fingerprint(to_jsonable(cfg))
     if summary_path.exists():
+        summary = read_json(summary_path, dict)
+        if "metrics" not in summary:
+            raise FileValidationError(
+                f"{summary_path} holds no metrics: it is not a summary of this pipeline; "
+                "delete it to evaluate again."
+            )
+        if summary.get("config_fingerprint") != config_fp:
+            older = "config_fingerprint" not in summary
+            raise FileValidationError(
+                f"{summary_path} was "
+                + ("written by an older version of asap-jax" if older else "made by another run")
+                + f" (configuration fingerprint {summary.get('config_fingerprint')!r}, this run "
+                f"{config_fp!r}); delete it to evaluate again."
+            )
         ctx.log("[6/6] evaluation: cached summary.json")
-        return json.loads(summary_path.read_text())
+        return summary
     per_seed = []
     key = jax.random.PRNGKey(cfg.seed + 10_000)  # seeds no training stage uses
 
@@ -589,6 +955,7 @@ def stage_evaluate(
     summary.update(
         preset=cfg.preset,
         method=name,
+        config_fingerprint=config_fp,
         eval_episodes_per_seed=cfg.eval_episodes,
         num_seeds=cfg.num_seeds,
         wall_clock_s={**ctx.timings, "total": sum(ctx.timings.values())},
@@ -596,7 +963,7 @@ def stage_evaluate(
     for extra in ("recovery_stats.json",):
         p = ctx.run_dir / extra
         if p.exists():
-            summary[extra.removesuffix(".json")] = json.loads(p.read_text())
+            summary[extra.removesuffix(".json")] = read_json(p, dict)
     if records:
         plot_learning_curves(
             {name: records}, ctx.run_dir / "learning_curves.png", horizon=cfg.horizon

@@ -8,13 +8,17 @@ JSON-able, so it is saved with the run and compared on ``--resume``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Literal
 
+import envs
 from asap_jax.agents.sac import SACConfig
 from asap_jax.experts import RuleExpertConfig
 from asap_jax.priors import ActorPretrainConfig
+from asap_jax.skill_env import REFERENCE_MAX_HORIZON
 from asap_jax.skills import RecoveryConfig
 from asap_jax.train import TrainConfig
+from envs import validation
 
 PRESETS = ("smoke", "cpu", "paper")
 
@@ -76,12 +80,13 @@ class PipelineConfig:
     gif_episodes: int = 1
 
     def __post_init__(self):
-        if self.preset not in PRESETS:
-            raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}.")
-        if self.skill not in ("paper", "reference"):
-            raise ValueError(f"skill must be 'paper' or 'reference', got {self.skill!r}.")
-        if self.expert not in ("rule", "rl"):
-            raise ValueError(f"expert must be 'rule' or 'rl', got {self.expert!r}.")
+        owner = "PipelineConfig"
+        count = functools.partial(validation.check_int, owner)
+        validation.check_choice(owner, "preset", self.preset, PRESETS)
+        count("seed", self.seed, lo=0, hi=2**31 - 1)
+        validation.check_type(owner, "env", self.env, dict)
+        validation.check_choice(owner, "skill", self.skill, ("paper", "reference"))
+        validation.check_choice(owner, "expert", self.expert, ("rule", "rl"))
         for name in (
             "num_seeds",
             "horizon",
@@ -92,16 +97,35 @@ class PipelineConfig:
             "eval_episodes",
             "eval_max_decisions",
         ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
-        if self.gif_episodes < 0:
-            raise ValueError(f"gif_episodes must be >= 0, got {self.gif_episodes}.")
+            count(name, getattr(self, name), lo=1)
+        count("gif_episodes", self.gif_episodes, lo=0)
+        validation.check_bool(owner, "demo_successful_only", self.demo_successful_only)
+        for name, cls in (
+            ("rule_expert", RuleExpertConfig),
+            ("recovery", RecoveryConfig),
+            ("actor_pretrain", ActorPretrainConfig),
+            ("critic_train", TrainConfig),
+            ("sac", SACConfig),
+            ("train", TrainConfig),
+        ):
+            validation.check_type(owner, name, getattr(self, name), cls)
+        if self.expert_train is not None:
+            validation.check_type(owner, "expert_train", self.expert_train, TrainConfig)
+        if self.skill == "reference" and self.horizon > REFERENCE_MAX_HORIZON:
+            raise ValueError(
+                f"{owner}.horizon must be <= {REFERENCE_MAX_HORIZON} steps with skill "
+                f"'reference' (its 30-m path at 1 m per step at most), got {self.horizon}."
+            )
         if self.demo_max_steps < self.horizon:
             raise ValueError(
-                f"demo_max_steps ({self.demo_max_steps}) must cover at least one skill "
-                f"({self.horizon} steps)."
+                f"{owner}.demo_max_steps ({self.demo_max_steps}) must cover at least one skill "
+                f"(horizon = {self.horizon} steps)."
             )
+        # The environment overrides are checked now, before anything is built or written.
+        try:
+            envs.make("highway", **self.env)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{owner}.env: {err}") from err
 
     def replace(self, **changes: Any) -> PipelineConfig:
         """A copy with ``changes`` (validated again)."""

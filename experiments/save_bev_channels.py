@@ -33,11 +33,18 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--rgb-out", default=None, help="also save the RGB frame here (PNG)")
     args = parser.parse_args(argv)
+    if args.steps < 1:
+        parser.error(f"--steps must be an integer >= 1, got {args.steps}.")
+    if not 0 <= args.seed < 2**31:
+        parser.error(f"--seed must be an integer in [0, 2**31 - 1], got {args.seed}.")
 
     bev = {"size_px": args.size}
     if args.original_quirks:
         bev.update(ego_history_px_per_m=4.0, draw_ego=False)
-    env, params = envs.make("highway", observation="bev", bev=bev)
+    try:
+        env, params = envs.make("highway", observation="bev", bev=bev)
+    except ValueError as err:  # e.g. --size below 8 px
+        parser.error(str(err))
     key, reset_key = jax.random.split(jax.random.PRNGKey(args.seed))
     obs, state = jax.jit(env.reset)(reset_key, params)
     step = jax.jit(env.step)

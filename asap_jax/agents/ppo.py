@@ -16,6 +16,7 @@ Advantages Â come from GAE(γ, λ) over the rollout; epochs × minibatches run 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -28,6 +29,7 @@ from flax import struct
 from asap_jax.agents import networks
 from asap_jax.agents.sac import gaussian_log_prob
 from asap_jax.types import Metrics, PyTree
+from envs import validation
 
 ACTION_SQUASHES = ("tanh", "clip")
 
@@ -66,32 +68,23 @@ class PPOConfig:
     hidden_sizes: tuple[int, ...] = (64, 64)
 
     def __post_init__(self):
-        if not self.learning_rate > 0:
-            raise ValueError(f"PPOConfig.learning_rate={self.learning_rate} must be > 0")
+        owner = "PPOConfig"
+        num = functools.partial(validation.check_number, owner)
+        num("learning_rate", self.learning_rate, lo=0.0, lo_open=True)
         for name in ("num_epochs", "minibatch_size"):
-            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
-                raise ValueError(f"PPOConfig.{name}={getattr(self, name)} must be an int >= 1")
+            validation.check_int(owner, name, getattr(self, name), lo=1)
         for name in ("gamma", "gae_lambda"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"PPOConfig.{name}={getattr(self, name)} must lie in [0, 1]")
-        if not self.clip_eps > 0:
-            raise ValueError(f"PPOConfig.clip_eps={self.clip_eps} must be > 0")
-        if self.value_clip_eps is not None and not self.value_clip_eps > 0:
-            raise ValueError(f"PPOConfig.value_clip_eps={self.value_clip_eps} must be > 0 or None")
-        if not self.max_grad_norm > 0:
-            raise ValueError(f"PPOConfig.max_grad_norm={self.max_grad_norm} must be > 0")
-        if self.vf_coef < 0 or self.ent_coef < 0:
-            raise ValueError("PPOConfig.vf_coef and ent_coef must be >= 0")
-        if self.action_squash not in ACTION_SQUASHES:
-            raise ValueError(
-                f"PPOConfig.action_squash={self.action_squash!r}; choose one of {ACTION_SQUASHES}"
-            )
-        if self.architecture not in networks.ARCHITECTURES:
-            raise ValueError(
-                f"PPOConfig.architecture={self.architecture!r}; choose one of "
-                f"{networks.ARCHITECTURES}"
-            )
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+            num(name, getattr(self, name), lo=0.0, hi=1.0)
+        num("clip_eps", self.clip_eps, lo=0.0, lo_open=True)
+        num("value_clip_eps", self.value_clip_eps, lo=0.0, lo_open=True, allow_none=True)
+        num("vf_coef", self.vf_coef, lo=0.0)
+        num("ent_coef", self.ent_coef, lo=0.0)
+        num("max_grad_norm", self.max_grad_norm, lo=0.0, lo_open=True)
+        validation.check_bool(owner, "normalize_advantages", self.normalize_advantages)
+        validation.check_choice(owner, "action_squash", self.action_squash, ACTION_SQUASHES)
+        validation.check_choice(owner, "architecture", self.architecture, networks.ARCHITECTURES)
+        hidden = validation.check_int_tuple(owner, "hidden_sizes", self.hidden_sizes, lo=1)
+        object.__setattr__(self, "hidden_sizes", hidden)
 
 
 @struct.dataclass

@@ -21,6 +21,7 @@ import numpy as np
 from flax import struct
 
 from asap_jax.types import PyTree
+from envs import validation
 
 
 @struct.dataclass
@@ -57,6 +58,12 @@ def bytes_per_transition(example_item: PyTree) -> int:
             for x in jax.tree.leaves(example_item)
         )
     )
+
+
+def replay_memory_bytes(capacity: int, example_item: PyTree, num_buffers: int = 1) -> int:
+    """Bytes of `num_buffers` buffers of `capacity` items shaped like `example_item` (what
+    `make_replay_buffer` allocates and checks against the free memory)."""
+    return int(capacity) * bytes_per_transition(example_item) * int(num_buffers)
 
 
 def available_memory_bytes() -> tuple[int, str]:
@@ -131,13 +138,14 @@ def make_replay_buffer(
         leading batch axis n ≤ capacity, `sample(state, key, batch_size)` returning a batch of
         items (leading axis batch_size), `size(state)`.
     """
-    if int(capacity) != capacity or capacity < 1:
-        raise ValueError(f"replay capacity={capacity} must be a positive integer")
-    capacity = int(capacity)
+    owner = "make_replay_buffer"
+    capacity = validation.check_int(owner, "capacity", capacity, lo=1, what="a positive integer")
+    validation.check_int(owner, "num_buffers", num_buffers, lo=1)
+    validation.check_number(owner, "memory_fraction", memory_fraction, lo=0.0, hi=1.0, lo_open=True)
     item_bytes = bytes_per_transition(example_transition)
     if check_available_memory:
         check_memory(
-            capacity * item_bytes * num_buffers,
+            replay_memory_bytes(capacity, example_transition, num_buffers),
             what=(
                 f"Replay of {num_buffers} × {capacity:,} transitions × {item_bytes:,} bytes/"
                 "transition"

@@ -18,6 +18,7 @@ optimiser states untouched while the critics train (critic pretraining, referenc
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -30,6 +31,7 @@ from flax import struct
 
 from asap_jax.agents import networks
 from asap_jax.types import Metrics, PyTree, Transition
+from envs import validation
 
 TANH_EPS = 1e-6  # the release's epsilon inside log(1 − tanh² + eps)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -67,27 +69,19 @@ class SACConfig:
     max_grad_norm: float | None = None
 
     def __post_init__(self):
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"SACConfig.gamma={self.gamma} must lie in [0, 1]")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"SACConfig.tau={self.tau} must lie in (0, 1]")
+        owner = "SACConfig"
+        num = functools.partial(validation.check_number, owner)
+        num("gamma", self.gamma, lo=0.0, hi=1.0)
+        num("tau", self.tau, lo=0.0, hi=1.0, lo_open=True)
         for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"SACConfig.{name}={getattr(self, name)} must be > 0")
-        if self.architecture not in networks.ARCHITECTURES:
-            raise ValueError(
-                f"SACConfig.architecture={self.architecture!r}; choose one of "
-                f"{networks.ARCHITECTURES}"
-            )
-        if not self.hidden_sizes or any(int(h) <= 0 for h in self.hidden_sizes):
-            raise ValueError(f"SACConfig.hidden_sizes={self.hidden_sizes} must be positive ints")
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-        if self.freeze_actor_updates < 0:
-            raise ValueError(
-                f"SACConfig.freeze_actor_updates={self.freeze_actor_updates} must be >= 0"
-            )
-        if self.max_grad_norm is not None and not self.max_grad_norm > 0:
-            raise ValueError(f"SACConfig.max_grad_norm={self.max_grad_norm} must be > 0 or None")
+            num(name, getattr(self, name), lo=0.0, lo_open=True)
+        num("target_entropy", self.target_entropy, allow_none=True)
+        validation.check_choice(owner, "architecture", self.architecture, networks.ARCHITECTURES)
+        hidden = validation.check_int_tuple(owner, "hidden_sizes", self.hidden_sizes, lo=1)
+        object.__setattr__(self, "hidden_sizes", hidden)
+        validation.check_int(owner, "freeze_actor_updates", self.freeze_actor_updates, lo=0)
+        validation.check_bool(owner, "prior_kl", self.prior_kl)
+        num("max_grad_norm", self.max_grad_norm, lo=0.0, lo_open=True, allow_none=True)
 
 
 @struct.dataclass

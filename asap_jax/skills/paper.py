@@ -33,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
+from envs import validation
+
 __all__ = [
     "SkillSpace",
     "generate",
@@ -60,16 +62,13 @@ def _cumsum(values: jax.Array) -> jax.Array:
     return jnp.sum(values[:, None] * jnp.asarray(np.triu(np.ones((n, n))), values.dtype), axis=0)
 
 
-def _check_range(name: str, value: tuple[float, float]) -> None:
-    if len(value) != 2:
-        raise ValueError(f"SkillSpace.{name} must be a (low, high) pair, got {value!r}.")
-    low, high = value
-    if not (math.isfinite(low) and math.isfinite(high)):
-        raise ValueError(f"SkillSpace.{name} must be finite, got {value!r}.")
+def _check_range(name: str, value: tuple[float, float], unit: str) -> tuple[float, float]:
+    low, high = validation.check_pair("SkillSpace", name, value, unit=unit)
     if not low < high:
         raise ValueError(
             f"SkillSpace.{name} is empty: low={low} must be strictly below high={high}."
         )
+    return low, high
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,18 +102,31 @@ class SkillSpace:
     num_speed_substeps: int = 2
 
     def __post_init__(self) -> None:
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer):
-            raise ValueError(
-                f"SkillSpace.horizon must be an int number of steps, got {self.horizon!r}."
-            )
-        if self.horizon < 1:
-            raise ValueError(f"SkillSpace.horizon must be >= 1 step, got {self.horizon}.")
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"SkillSpace.dt must be a positive number of seconds, got {self.dt}.")
-        for name in ("lateral_range_m", "heading_range_rad", "speed_range_mps", "accel_range_mps2"):
-            _check_range(name, getattr(self, name))
-        if not (math.isfinite(self.max_speed_mps) and self.max_speed_mps > 0):
-            raise ValueError(f"SkillSpace.max_speed_mps must be > 0, got {self.max_speed_mps}.")
+        owner = "SkillSpace"
+        validation.check_int(owner, "horizon", self.horizon, lo=1, what="an integer of steps")
+        validation.check_number(owner, "dt", self.dt, lo=0.0, lo_open=True, unit="s")
+        units = {
+            "lateral_range_m": "m",
+            "heading_range_rad": "rad",
+            "speed_range_mps": "m/s",
+            "accel_range_mps2": "m/s²",
+        }
+        for name, unit in units.items():
+            object.__setattr__(self, name, _check_range(name, getattr(self, name), unit))
+        validation.check_number(
+            owner, "max_speed_mps", self.max_speed_mps, lo=0.0, lo_open=True, unit="m/s"
+        )
+        validation.check_number(
+            owner,
+            "min_path_length_m",
+            self.min_path_length_m,
+            lo=0.0,
+            lo_open=True,
+            unit="m",
+            allow_none=True,
+        )
+        validation.check_int(owner, "num_path_samples", self.num_path_samples, lo=2)
+        validation.check_int(owner, "num_speed_substeps", self.num_speed_substeps, lo=1)
         lo, hi = self.heading_range_rad
         if lo <= -math.pi / 2 or hi >= math.pi / 2:
             raise ValueError(
@@ -130,18 +142,6 @@ class SkillSpace:
         if self.min_path_length_m is None:
             object.__setattr__(
                 self, "min_path_length_m", float(self.max_speed_mps * self.horizon * self.dt)
-            )
-        if not (math.isfinite(self.min_path_length_m) and self.min_path_length_m > 0):
-            raise ValueError(
-                f"SkillSpace.min_path_length_m must be > 0 m, got {self.min_path_length_m}."
-            )
-        if self.num_path_samples < 2:
-            raise ValueError(
-                f"SkillSpace.num_path_samples must be >= 2, got {self.num_path_samples}."
-            )
-        if self.num_speed_substeps < 1:
-            raise ValueError(
-                f"SkillSpace.num_speed_substeps must be >= 1, got {self.num_speed_substeps}."
             )
 
     @property

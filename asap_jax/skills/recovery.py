@@ -50,6 +50,7 @@ import optax
 from jax.typing import ArrayLike
 
 from asap_jax.skills import paper, reference
+from envs import validation
 
 __all__ = [
     "REFERENCE_CONFIG",
@@ -115,13 +116,12 @@ class RecoveryConfig:
             "adam_steps": self.adam_steps,
             "lm_steps": self.lm_steps,
         }
+        owner = "RecoveryConfig"
         for name, value in counts.items():
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-                raise ValueError(f"RecoveryConfig.{name} must be an int >= 0, got {value!r}.")
-        if self.lm_jacobian_every < 1:
-            raise ValueError(
-                f"RecoveryConfig.lm_jacobian_every must be >= 1, got {self.lm_jacobian_every}."
-            )
+            validation.check_int(owner, name, value, lo=0)
+        validation.check_bool(owner, "analytic_start", self.analytic_start)
+        validation.check_int(owner, "lm_jacobian_every", self.lm_jacobian_every, lo=1)
+        validation.check_int(owner, "num_refine", self.num_refine, lo=1)
         if self.num_starts < 1:
             raise ValueError(
                 "RecoveryConfig has no starts: enable analytic_start or give a grid "
@@ -138,12 +138,11 @@ class RecoveryConfig:
             "l1_smoothing": self.l1_smoothing,
         }
         for name, value in positive.items():
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"RecoveryConfig.{name} must be > 0, got {value!r}.")
-        for name in ("heading_weight_m_per_rad", "speed_weight_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"RecoveryConfig.{name} must be >= 0, got {value!r}.")
+            validation.check_number(owner, name, value, lo=0.0, lo_open=True)
+        validation.check_number(
+            owner, "heading_weight_m_per_rad", self.heading_weight_m_per_rad, lo=0.0, unit="m/rad"
+        )
+        validation.check_number(owner, "speed_weight_s", self.speed_weight_s, lo=0.0, unit="s")
 
     @property
     def num_grid(self) -> int:

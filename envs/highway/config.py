@@ -8,11 +8,16 @@ that may be traced, vmapped or randomised (IDM/MOBIL gains, speeds, reward weigh
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Literal
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
+
+from envs import validation
 
 KMH = 1.0 / 3.6  # m/s per km/h
 
@@ -21,6 +26,9 @@ VEHICLE_TYPES = ((4.25, 1.7), (4.4, 1.85), (4.5, 1.86), (5.8, 2.3))
 VEHICLE_TYPE_PROBS = (0.2, 0.3, 0.3, 0.2)
 
 ObservationMode = Literal["vector", "bev", "both"]
+
+# Longest road in m: float32 positions keep about 1 cm resolution up to here.
+MAX_ROAD_LENGTH_M = 1e5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,15 +49,20 @@ class BEVConfig:
     draw_ego: bool = True
 
     def __post_init__(self):
-        if self.size_px < 8:
-            raise ValueError(f"BEVConfig.size_px must be >= 8, got {self.size_px}.")
-        if not self.meters_per_px > 0:
-            raise ValueError(f"BEVConfig.meters_per_px must be > 0, got {self.meters_per_px}.")
-        if self.ego_history_px_per_m is not None and not self.ego_history_px_per_m > 0:
-            raise ValueError(
-                "BEVConfig.ego_history_px_per_m must be > 0 or None, "
-                f"got {self.ego_history_px_per_m}."
-            )
+        validation.check_int("BEVConfig", "size_px", self.size_px, lo=8)
+        validation.check_number(
+            "BEVConfig", "meters_per_px", self.meters_per_px, lo=0, lo_open=True, unit="m/px"
+        )
+        validation.check_number(
+            "BEVConfig",
+            "ego_history_px_per_m",
+            self.ego_history_px_per_m,
+            lo=0,
+            lo_open=True,
+            unit="px/m",
+            allow_none=True,
+        )
+        validation.check_bool("BEVConfig", "draw_ego", self.draw_ego)
 
     @property
     def range_m(self) -> float:
@@ -128,70 +141,91 @@ class HighwayConfig:
     perception_range_m: float = 50.0
 
     def __post_init__(self):
+        owner = "HighwayConfig"
+        num = functools.partial(validation.check_number, owner)
+        count = functools.partial(validation.check_int, owner)
+        positive = dict(lo=0.0, lo_open=True)
+
         def fail(msg: str):
-            raise ValueError(f"HighwayConfig: {msg}")
+            raise ValueError(f"{owner}: {msg}")
 
         if isinstance(self.bev, dict):
             object.__setattr__(self, "bev", BEVConfig(**self.bev))
-        object.__setattr__(self, "lane_counts", tuple(int(n) for n in self.lane_counts))
-        if not self.lane_counts or min(self.lane_counts) < 1:
-            fail(f"lane_counts must be a non-empty tuple of counts >= 1, got {self.lane_counts}.")
-        lo, hi = self.lane_width_range_m
-        if not 0 < lo <= hi:
-            fail(f"lane_width_range_m must satisfy 0 < low <= high, got {self.lane_width_range_m}.")
-        lo, hi = self.block_length_range_m
-        if not 0 < lo <= hi:
+        validation.check_type(owner, "bev", self.bev, BEVConfig)
+        object.__setattr__(
+            self, "lane_counts", validation.check_int_tuple(owner, "lane_counts", self.lane_counts)
+        )
+        for name in ("lane_width_range_m", "block_length_range_m"):
+            pair = validation.check_pair(owner, name, getattr(self, name), **positive, unit="m")
+            object.__setattr__(self, name, pair)
+        widest = max(width for _, width in VEHICLE_TYPES)
+        if self.lane_width_range_m[0] < widest:
             fail(
-                "block_length_range_m must satisfy 0 < low <= high, "
-                f"got {self.block_length_range_m}."
+                f"lane_width_range_m must not go below the widest vehicle ({widest} m, which "
+                f"would not fit in its lane), got {self.lane_width_range_m}."
+            )
+        num("first_block_m", self.first_block_m, **positive, unit="m")
+        count("num_blocks", self.num_blocks, lo=0)
+        count("num_maps", self.num_maps, lo=0, what="an integer (0 = a fresh road every episode)")
+        count("map_seed", self.map_seed, lo=0, hi=2**31 - 1)
+        count("max_vehicles", self.max_vehicles, lo=1)
+        num("traffic_density", self.traffic_density, lo=0.0, hi=1.0)
+        num("spawn_start_m", self.spawn_start_m, lo=0.0, unit="m")
+        num("spawn_range_m", self.spawn_range_m, lo=self.spawn_start_m, unit="m, >= spawn_start_m")
+        longest = max(length for length, _ in VEHICLE_TYPES)
+        num(
+            "slot_spacing_m",
+            self.slot_spacing_m,
+            lo=longest,
+            lo_open=True,
+            unit=f"m: the longest vehicle is {longest} m long, closer slots spawn overlapping cars",
+        )
+        num("dt", self.dt, **positive, unit="s")
+        lanes = min(self.lane_counts)
+        count(
+            "ego_spawn_lane",
+            self.ego_spawn_lane,
+            lo=-1,
+            hi=lanes - 1,
+            what=f"an integer (-1: a random lane; the smallest lane count is {lanes})",
+        )
+        num("ego_spawn_s_m", self.ego_spawn_s_m, lo=0.0, unit="m")
+        for name in ("ego_length_m", "ego_width_m", "wheelbase_m"):
+            num(name, getattr(self, name), **positive, unit="m")
+        num(
+            "max_steer_rad",
+            self.max_steer_rad,
+            **positive,
+            hi=math.pi / 2,
+            hi_open=True,
+            unit="rad",
+        )
+        num("steer_gain_rad", self.steer_gain_rad, **positive, unit="rad")
+        num("accel_gain", self.accel_gain, **positive, unit="m/s²")
+        num("ego_max_speed", self.ego_max_speed, **positive, unit="m/s")
+        num("arrival_margin_m", self.arrival_margin_m, lo=0.0, unit="m")
+        num("time_limit_speed", self.time_limit_speed, **positive, unit="m/s")
+        validation.check_bool(owner, "timeout_is_terminal", self.timeout_is_terminal)
+        count("ego_history_len", self.ego_history_len, lo=1)
+        validation.check_choice(owner, "observation", self.observation, ("vector", "bev", "both"))
+        count("num_nearest", self.num_nearest, lo=1)
+        num("perception_range_m", self.perception_range_m, **positive, unit="m")
+        if self.max_road_length_m > MAX_ROAD_LENGTH_M:
+            fail(
+                f"the longest road (first_block_m + num_blocks x block_length_range_m[1] = "
+                f"{self.max_road_length_m:g} m) must be <= {MAX_ROAD_LENGTH_M:g} m, so that "
+                "float32 positions stay accurate to a centimetre."
+            )
+        if self.max_road_length_m / self.time_limit_speed / self.dt > 2**31 - 1:
+            fail(
+                "the time limit (road length / time_limit_speed / dt steps) does not fit an "
+                "int32; raise time_limit_speed or dt."
             )
         if (
             self.first_block_m <= self.ego_spawn_s_m + self.arrival_margin_m
             and self.num_blocks == 0
         ):
             fail("the road is too short for the ego to spawn before the arrival zone.")
-        if self.num_blocks < 0:
-            fail(f"num_blocks must be >= 0, got {self.num_blocks}.")
-        if self.first_block_m <= 0:
-            fail(f"first_block_m must be > 0, got {self.first_block_m}.")
-        if self.num_maps < 0:
-            fail(f"num_maps must be >= 0 (0 = a fresh road every episode), got {self.num_maps}.")
-        if self.max_vehicles < 1:
-            fail(f"max_vehicles must be >= 1, got {self.max_vehicles}.")
-        if not 0.0 <= self.traffic_density <= 1.0:
-            fail(f"traffic_density must be in [0, 1], got {self.traffic_density}.")
-        if self.slot_spacing_m <= 0:
-            fail(f"slot_spacing_m must be > 0, got {self.slot_spacing_m}.")
-        if self.spawn_range_m < self.spawn_start_m:
-            fail(
-                f"spawn_range_m ({self.spawn_range_m}) must be >= spawn_start_m "
-                f"({self.spawn_start_m})."
-            )
-        if not self.dt > 0 or not math.isfinite(self.dt):
-            fail(f"dt must be a finite number > 0 s, got {self.dt}.")
-        if self.ego_spawn_lane < -1 or self.ego_spawn_lane >= min(self.lane_counts):
-            fail(
-                f"ego_spawn_lane must be -1 (random) or in [0, {min(self.lane_counts) - 1}] "
-                f"(the smallest lane count is {min(self.lane_counts)}), got {self.ego_spawn_lane}."
-            )
-        for name in (
-            "ego_length_m",
-            "ego_width_m",
-            "wheelbase_m",
-            "ego_max_speed",
-            "time_limit_speed",
-            "accel_gain",
-            "steer_gain_rad",
-            "max_steer_rad",
-        ):
-            if not getattr(self, name) > 0:
-                fail(f"{name} must be > 0, got {getattr(self, name)}.")
-        if self.ego_history_len < 1:
-            fail(f"ego_history_len must be >= 1, got {self.ego_history_len}.")
-        if self.observation not in ("vector", "bev", "both"):
-            fail(f"observation must be 'vector', 'bev' or 'both', got {self.observation!r}.")
-        if self.num_nearest < 1:
-            fail(f"num_nearest must be >= 1, got {self.num_nearest}.")
         if self.max_spawned > self.max_vehicles:
             fail(
                 f"up to {self.max_spawned} vehicles can spawn ({self.slots_per_lane} slots per "
@@ -232,7 +266,8 @@ class EnvParams:
     IDM (Treiber et al. 2000), defaults as highway-env's ``IDMVehicle``: ``idm_accel_max`` is the
     comfortable acceleration a, ``idm_decel_comfort`` the comfortable deceleration b,
     ``idm_min_gap`` the jam distance s0 (bumper to bumper; highway-env's 10 m centre to centre
-    for its 5 m cars), ``idm_time_headway`` T, ``idm_delta`` δ. ``idm_decel_max`` bounds braking.
+    for its 5 m cars equals it only at standstill, see ``envs.traffic.idm_acceleration``),
+    ``idm_time_headway`` T, ``idm_delta`` δ. ``idm_decel_max`` bounds braking.
 
     MOBIL (Kesting et al. 2007), defaults as highway-env: politeness p, acceleration-gain
     threshold, the safe braking b_safe imposed on the new follower, and the decision period.
@@ -278,8 +313,77 @@ class EnvParams:
     reward_timeout: float = 0.0
 
 
+# Largest magnitude of a reward weight: an episode's sum stays far from float32 overflow.
+MAX_REWARD_WEIGHT = 1e6
+
+_POSITIVE = dict(lo=0.0, lo_open=True)
+# Allowed values of the ``EnvParams`` fields (see ``validate_params``); fields not listed here
+# (and not reward weights) must be finite.
+PARAM_BOUNDS: dict[str, dict] = {
+    "idm_accel_max": dict(_POSITIVE, unit="m/s²"),
+    "idm_decel_comfort": dict(_POSITIVE, unit="m/s²"),
+    "idm_decel_max": dict(_POSITIVE, unit="m/s²"),
+    "idm_min_gap": dict(lo=0.0, unit="m"),
+    "idm_time_headway": dict(lo=0.0, unit="s"),
+    "idm_delta": dict(_POSITIVE),
+    "mobil_politeness": dict(lo=0.0, hi=1.0),
+    "mobil_gain_threshold": dict(unit="m/s²"),
+    "mobil_safe_braking": dict(_POSITIVE, unit="m/s²"),
+    "mobil_period": dict(_POSITIVE, unit="s"),
+    "lane_change_time": dict(_POSITIVE, unit="s"),
+    "lane_change_max_lateral_speed": dict(_POSITIVE, unit="m/s"),
+    # A body pivoting about its rear stays inside the road only while its length is at most the
+    # lane change's distance constant (``envs.traffic.step_traffic``).
+    "lane_change_min_length_m": dict(
+        lo=max(length for length, _ in VEHICLE_TYPES),
+        unit="m, at least the longest vehicle, or a turning body can cross a road edge",
+    ),
+    "lane_change_max_heading_rad": dict(_POSITIVE, hi=math.pi / 2, hi_open=True, unit="rad"),
+    "lane_change_max_curvature": dict(_POSITIVE, unit="1/m"),
+    "lane_speed_mean": dict(lo=0.0, unit="m/s"),
+    "lane_speed_spread": dict(lo=0.0, unit="m/s"),
+    "traffic_max_speed": dict(_POSITIVE, unit="m/s"),
+    "progress_unit_m": dict(_POSITIVE, unit="m"),
+}
+
+
+def validate_params(params: EnvParams) -> EnvParams:
+    """Check every field of ``params`` on the host; returns ``params`` unchanged.
+
+    Each field may be a Python number or a scalar or batched array (every element is checked);
+    tracers (inside ``jit``/``vmap``) are skipped, so the check belongs where parameters enter
+    from the user (``envs.make``, experiment entry points), not inside traced code. Every value
+    must be finite; accelerations, decelerations, δ, the MOBIL period, the lane-change time and
+    lateral speed, the traffic speed limit and the progress unit > 0; the jam distance, the time
+    headway and the lane speeds >= 0 with ``lane_speed_mean - lane_speed_spread >= 0``; the
+    politeness in [0, 1]; reward weights within ±``MAX_REWARD_WEIGHT``.
+
+    Raises:
+        ConfigTypeError: ``params`` is not an ``EnvParams`` or a field is not numeric.
+        ValueError: a field is non-finite or out of range (named, with the value).
+    """
+    validation.check_type("validate_params", "params", params, EnvParams)
+    for field in dataclasses.fields(params):
+        bounds = PARAM_BOUNDS.get(field.name, {})
+        if field.name.startswith("reward_"):
+            bounds = dict(lo=-MAX_REWARD_WEIGHT, hi=MAX_REWARD_WEIGHT)
+        validation.check_array(
+            "EnvParams", field.name, getattr(params, field.name), float32=True, **bounds
+        )
+    mean, spread = params.lane_speed_mean, params.lane_speed_spread
+    if not isinstance(mean, jax.core.Tracer) and not isinstance(spread, jax.core.Tracer):
+        slowest = np.asarray(mean, np.float64) - np.asarray(spread, np.float64)
+        if np.any(slowest < 0):
+            raise ValueError(
+                "EnvParams.lane_speed_spread must be <= lane_speed_mean so that no lane's target "
+                f"speed is negative, got mean {validation.describe(np.asarray(mean))} m/s and "
+                f"spread {validation.describe(np.asarray(spread))} m/s."
+            )
+    return params
+
+
 def default_params() -> EnvParams:
     """The default ``EnvParams`` as float32 arrays."""
-    import jax
-
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), EnvParams())
+    return jax.tree_util.tree_map(
+        lambda x: jnp.asarray(x, jnp.float32), validate_params(EnvParams())
+    )

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from envs import ego as ego_lib
 from envs import road as road_lib
 from envs import traffic as traffic_lib
+from envs import validation
 from envs.geometry import box_corners, boxes_overlap
 from envs.highway.config import EnvParams, HighwayConfig, default_params
 from envs.highway.state import Ego, EnvState
@@ -75,7 +76,8 @@ class HighwayEnv:
     action_size = 2
 
     def __init__(self, config: HighwayConfig | None = None):
-        self.config = config if config is not None else HighwayConfig()
+        config = config if config is not None else HighwayConfig()
+        self.config = validation.check_type("HighwayEnv", "config", config, HighwayConfig)
 
     # ------------------------------------------------------------------ spaces
 
@@ -189,7 +191,18 @@ class HighwayEnv:
     def step_to(
         self, key: jax.Array, state: EnvState, position: jax.Array, params: EnvParams
     ) -> tuple[Any, EnvState, jax.Array, jax.Array, jax.Array, dict]:
-        """Advance one ``dt`` moving the ego to ``position`` (2,) in world m (skill execution)."""
+        """Advance one ``dt`` moving the ego to ``position`` (2,) in world m (skill execution).
+
+        The target is sanitised as ``step`` sanitises actions (``envs.ego.sanitize_target``):
+        a NaN coordinate keeps the ego's, ±inf and far targets are approached by at most
+        ``ego_max_speed * dt``, so the ego speed stays within [0, ego_max_speed].
+        """
+        position = jnp.asarray(position)
+        if position.shape != (2,):
+            raise ValueError(
+                "HighwayEnv.step_to expects one world position of shape (2,) [x, y] in m; got "
+                f"shape {position.shape}. Batch with jax.vmap."
+            )
         state, reward, terminated, truncated, info = self.transition(
             key, state, lambda ego: ego_lib.follow_pose(self.config, ego, position), params
         )

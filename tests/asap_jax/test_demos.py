@@ -132,3 +132,25 @@ def test_skill_agent_demonstrations_record_every_simulation_step():
     assert np.all(np.diff(inside[:, 0]) >= -1e-4)
     # The scene at each skill start is the recorded state at that step.
     np.testing.assert_allclose(demos.scenes.ego.x[0, 1], demos.states[0, 5, 0], atol=1e-5)
+
+
+def test_a_file_from_another_configuration_is_refused(tiny, tmp_path):
+    env, params, demos = tiny
+    template = env.reset_state(jax.random.PRNGKey(0), params)
+    settings = {"env": TINY, "expert": "rule", "rule_expert": {"noise_std": 0.0}, "seed": 1}
+    path = demos_lib.save(demos, tmp_path / "d.npz", config=settings)
+    assert demos_lib.load(path, template, config=settings).num_episodes == 3
+    # Same array shapes, other settings: refused, with the differences.
+    other = {**settings, "rule_expert": {"noise_std": 0.2}}
+    with pytest.raises(
+        demos_lib.DemoFileError, match=r"(?s)d\.npz was made with another.*noise_std: 0\.0 in file"
+    ):
+        demos_lib.load(path, template, config=other)
+    # A file without a fingerprint (older versions) is refused when a configuration is expected.
+    old = demos_lib.save(demos, tmp_path / "old.npz")
+    with pytest.raises(demos_lib.DemoFileError, match=r"older version.*delete it to recollect"):
+        demos_lib.load(old, template, config=settings)
+    demos_lib.load(old, template)  # and read as before when none is
+    (tmp_path / "empty.npz").write_bytes(b"")
+    with pytest.raises(demos_lib.DemoFileError, match=r"empty\.npz is not a readable"):
+        demos_lib.load(tmp_path / "empty.npz", template)

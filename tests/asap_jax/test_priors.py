@@ -8,6 +8,7 @@ import pytest
 from asap_jax.agents.sac import SACConfig, make_sac
 from asap_jax.priors import ActorPretrainConfig, pretrain_actor, pretrain_loss, split_holdout
 from asap_jax.types import Transition
+from envs.validation import NonFiniteLossError
 
 
 @pytest.fixture(scope="module")
@@ -98,3 +99,13 @@ def test_frozen_actor_sac_fits_the_critic_and_keeps_the_actor():
     ):
         np.testing.assert_array_equal(a, b)
     assert float(state.log_alpha) == float(init.log_alpha)
+
+
+def test_non_finite_pretraining_losses_stop_with_the_epoch(sac):
+    obs, actions = _dataset(n=16)
+    key, cfg = jax.random.PRNGKey(1), ActorPretrainConfig(epochs=1, batch_size=8)
+    train_idx, _ = split_holdout(16, cfg.holdout_fraction, jax.random.split(key)[0])
+    obs[train_idx[0]] = np.nan  # the held-out data stay clean: epoch 0 is fine
+    params = sac.actor.init(jax.random.PRNGKey(0), jnp.zeros((1, 3)))  # the actor alone: cheap
+    with pytest.raises(NonFiniteLossError, match=r"epoch 1: train_loss=nan"):
+        pretrain_actor(sac, params, obs, actions, key, cfg)

@@ -10,6 +10,7 @@ import pytest
 from asap_jax.agents.ppo import PPOConfig, make_ppo
 from asap_jax.agents.sac import SACConfig, make_sac
 from asap_jax.train import CompactReplay, TrainConfig, evaluate, make_train, run
+from envs.validation import NonFiniteLossError
 from tests.asap_jax.agents.toy_env import FAST_COMPILE, MAX_STEPS, PointMass, fast_jit, render
 
 RANDOM_POLICY_RETURN = -15.0  # uniform random actions on the point mass (≈ −15)
@@ -314,3 +315,35 @@ def test_run_starts_from_a_given_agent_state_and_critic_pretraining_keeps_the_ac
     assert not np.allclose(
         jax.tree.leaves(state.agent.critic_params)[0], jax.tree.leaves(init_state.critic_params)[0]
     )
+
+
+def test_non_finite_losses_stop_the_run_and_save_nothing(tmp_path):
+    env = PointMass()
+    sac = make_sac(SACConfig(hidden_sizes=(8,)), (2,), jnp.float32, 2)
+    state = fast_jit(sac.init)(jax.random.key(0))
+    broken = state.replace(critic_params=jax.tree.map(lambda x: x * jnp.nan, state.critic_params))
+    config = TrainConfig(
+        num_chunks=2,
+        iterations_per_chunk=4,
+        num_envs=2,
+        batch_size=8,
+        replay_capacity=100,
+        min_replay_size=8,
+        eval_every_chunks=0,
+        checkpoint_every_chunks=1,
+    )
+    with pytest.raises(NonFiniteLossError, match=r"chunk 1 .*critic_loss=nan.*Likely causes"):
+        run(
+            config,
+            env,
+            env.default_params,
+            sac,
+            key=jax.random.key(1),
+            init_state=broken,
+            run_dir=tmp_path,
+            progress=False,
+            tensorboard=False,
+            compiler_options=FAST_COMPILE,
+        )
+    checkpoints = tmp_path / "checkpoints"
+    assert not checkpoints.exists() or not any(checkpoints.iterdir())

@@ -1,9 +1,11 @@
-"""Checkpoints: atomic save/load, clear errors, and exact resume after SIGINT."""
+"""Checkpoints: atomic save/load, clear errors, fallback from a corrupt newest checkpoint, and
+exact resume after SIGINT."""
 
 from __future__ import annotations
 
 import json
 import os
+import pickle
 import signal
 
 import jax
@@ -85,6 +87,25 @@ def test_interrupted_and_resumed_run_equals_an_uninterrupted_run(tmp_path):
     with pytest.raises(ckpt.CheckpointError, match=r"meta\.json.*\n.*batch_size: 16 .* 32"):
         run(other, env, env.default_params, sac, run_dir=tmp_path / "b", resume=True, **common)
 
+    # A corrupt newest checkpoint: the resume falls back to the previous kept one, says so,
+    # sets the corrupt one aside (never deleted or overwritten) and still reproduces the run.
+    ckpt_dir = tmp_path / "b" / "checkpoints"
+    assert [p.name for p in ckpt.list_checkpoints(ckpt_dir)] == [
+        "chunk_00000003",
+        "chunk_00000004",
+    ]
+    corrupt = ckpt_dir / "chunk_00000004" / "state.npz"
+    corrupt.write_bytes(corrupt.read_bytes()[:100])
+    with pytest.warns(RuntimeWarning, match=r"chunk_00000004.*falling back.*chunk_00000003"):
+        again_state, again = run(
+            CONFIG, env, env.default_params, sac, run_dir=tmp_path / "b", resume=True, **common
+        )
+    assert _reproducible(again.records) == _reproducible(full.records)
+    jax.tree.map(np.testing.assert_array_equal, _as_numpy(again_state), _as_numpy(full_state))
+    kept = ckpt_dir / "unreadable_chunk_00000004" / "state.npz"
+    assert len(kept.read_bytes()) == 100
+    assert ckpt.latest_checkpoint(ckpt_dir).name == "chunk_00000004"
+
 
 def _small_state():
     return {
@@ -151,3 +172,44 @@ def test_an_incompatible_checkpoint_names_the_mismatch(tmp_path):
     (path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ckpt.CheckpointError, match="format version 99"):
         ckpt.load_checkpoint(path, state)
+
+
+def test_every_kind_of_broken_checkpoint_file_raises_a_checkpoint_error_naming_it(tmp_path):
+    state = _small_state()
+    path = ckpt.save_checkpoint(tmp_path, 1, state, {})
+    cases = {
+        ("state.npz", b""): r"state\.npz is corrupt or truncated \(EOFError",
+        ("state.npz", pickle.dumps({"leaf_0": 1})): r"state\.npz is corrupt",
+        ("meta.json", b"\xff\xfe\x00 not text"): r"meta\.json is unreadable \(UnicodeDecodeError",
+        ("meta.json", b"[1, 2]"): r"meta\.json holds a JSON list",
+        ("meta.json", json.dumps({"format_version": 1}).encode()): r"meta\.json lacks step",
+    }
+    for (name, data), pattern in cases.items():
+        original = (path / name).read_bytes()
+        (path / name).write_bytes(data)
+        with pytest.raises(ckpt.CheckpointError, match=pattern):
+            ckpt.load_checkpoint(path, state)
+        (path / name).write_bytes(original)
+    ckpt.load_checkpoint(path, state)
+
+
+def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_kept_one(tmp_path):
+    state = _small_state()
+    ckpt.save_checkpoint(tmp_path, 1, state, {"lr": 0.1})
+    newest = ckpt.save_checkpoint(
+        tmp_path, 2, {**state, "count": jnp.asarray(9, jnp.int32)}, {"lr": 0.1}
+    )
+    # Another configuration is not a corruption: no fallback.
+    with pytest.raises(ckpt.CheckpointConfigError, match=r"lr: 0\.1 in checkpoint, 0\.2 now"):
+        ckpt.restore_latest(tmp_path, state, {"lr": 0.2})
+    (newest / "state.npz").write_bytes(b"")
+    with pytest.warns(RuntimeWarning, match=r"chunk_00000002.*falling back.*chunk_00000001"):
+        loaded, meta, used, skipped = ckpt.restore_latest(tmp_path, state, {"lr": 0.1})
+    assert meta["step"] == 1 and int(loaded["count"]) == 3
+    assert used.name == "chunk_00000001" and skipped == [newest]
+    assert (newest / "state.npz").read_bytes() == b""  # left as it was
+    (tmp_path / "chunk_00000001" / "meta.json").write_text("{")
+    with pytest.raises(
+        ckpt.CheckpointError, match=r"(?s)no checkpoint in .* loads.*chunk_00000002.*chunk_00000001"
+    ):
+        ckpt.restore_latest(tmp_path, state)

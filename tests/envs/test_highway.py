@@ -229,14 +229,43 @@ def test_auto_reset_contract(small):
     np.testing.assert_allclose(obs, env.observe(new_state, params), rtol=1e-6)
 
 
-def test_non_finite_actions_never_reach_the_state(small):
+def test_non_finite_actions_and_targets_never_reach_the_state(small):
+    """``step`` sanitises actions and ``step_to`` its target: every state leaf stays finite."""
     env, params = small
     _, state = env.reset(jax.random.PRNGKey(0), params)
-    step = jax.jit(env.step)
-    for bad in ([jnp.nan, 0.5], [jnp.inf, -jnp.inf], [5.0, -7.0]):
-        obs, state, reward, *_ = step(jax.random.PRNGKey(1), state, jnp.array(bad), params)
-        assert bool(jnp.all(jnp.isfinite(obs))) and bool(jnp.isfinite(reward))
-        assert bool(jnp.isfinite(state.ego.x)) and bool(jnp.isfinite(state.ego.heading))
+    x, y = float(state.ego.x), float(state.ego.y)
+    actions = jnp.array([[jnp.nan, 0.5], [jnp.inf, -jnp.inf], [5.0, -7.0], [0.0, 0.0]] * 2)
+    targets = jnp.array(
+        [
+            [1e30, 0.0],
+            [-1e30, 0.0],
+            [jnp.nan, y],
+            [jnp.inf, -jnp.inf],
+            [jnp.nan, jnp.nan],
+            [-jnp.inf, jnp.nan],
+            [1e30, -1e30],
+            [x + 0.5, y],  # reachable: reached exactly
+        ],
+        jnp.float32,
+    )
+
+    def both(action, target):  # one compiled program for both kinds of step
+        key = jax.random.PRNGKey(1)
+        return env.step(key, state, action, params), env.step_to(key, state, target, params)
+
+    out, out_to = jax.jit(jax.vmap(both))(actions, targets)
+    for leaf in jax.tree_util.tree_leaves((out, out_to)):
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+    ego = out_to[1].ego
+    speed = np.asarray(ego.speed)
+    assert np.all(speed >= 0.0) and np.all(speed <= env.config.ego_max_speed)
+    moved = np.hypot(np.asarray(ego.x) - x, np.asarray(ego.y) - y)
+    assert np.all(moved <= env.config.ego_max_speed * env.config.dt * (1 + 1e-4))
+    assert moved[2] == moved[4] == 0.0  # a NaN coordinate keeps the ego's
+    assert float(ego.x[0]) > x > float(ego.x[1])  # ±1e30: one step towards the target
+    assert float(ego.x[7]) == x + 0.5 and float(speed[7]) == pytest.approx(5.0, rel=1e-4)
+    with pytest.raises(ValueError, match=r"shape \(2,\)"):
+        env.step_to(jax.random.PRNGKey(1), state, jnp.zeros(3), params)
 
 
 def test_wrong_action_shape_is_a_clear_error(small):

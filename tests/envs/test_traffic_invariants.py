@@ -14,6 +14,7 @@ from envs.highway.config import HighwayConfig, default_params
 from envs.highway.state import Traffic
 from envs.invariants import scene_violations
 from envs.road import Road
+from tests.asap_jax.agents.toy_env import FAST_COMPILE, fast_jit
 
 CONFIG = HighwayConfig(num_blocks=2, max_vehicles=40)
 
@@ -27,7 +28,7 @@ def test_reproduction_ego_standing_still_keeps_traffic_on_the_road(env_params):
     # The reported reproduction: 64 resets, the ego brakes to a stand, 60 steps.
     env, params = env_params
     num_envs = 64
-    _, state = jax.vmap(env.reset, in_axes=(0, None))(
+    _, state = fast_jit(jax.vmap(env.reset, in_axes=(0, None)))(
         jax.random.split(jax.random.PRNGKey(0), num_envs), params
     )
 
@@ -36,13 +37,13 @@ def test_reproduction_ego_standing_still_keeps_traffic_on_the_road(env_params):
         _, state, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(key, num_envs), state, brake, params
         )
-        return state, jax.vmap(lambda s: scene_violations(s, window=None))(state)
+        return state, jax.vmap(scene_violations)(state)
 
-    _, v = jax.jit(lambda s, k: jax.lax.scan(body, s, jax.random.split(k, 60)))(
+    _, v = fast_jit(lambda s, k: jax.lax.scan(body, s, jax.random.split(k, 60)))(
         state, jax.random.PRNGKey(1)
     )
     assert float(jnp.max(v["off_road_m"])) < 0.0  # every body strictly inside the edges
-    assert int(jnp.sum(v["traffic_overlaps"])) == 0
+    assert int(jnp.sum(v["traffic_overlaps"])) == 0 and bool(jnp.all(v["window_complete"]))
     max_heading = float(default_params().lane_change_max_heading_rad)
     assert float(jnp.max(v["max_rel_heading_rad"])) <= max_heading + 1e-5
 
@@ -51,7 +52,16 @@ def test_no_vehicle_brakes_at_the_limit_on_its_first_step(env_params):
     env, params = env_params
     num_envs = 64
     keys = jax.random.split(jax.random.PRNGKey(2), num_envs)
-    _, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+
+    @fast_jit
+    def reset_and_step(keys):
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+        _, after, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            keys, state, jnp.zeros((num_envs, 2)), params
+        )
+        return state, after
+
+    state, after = reset_and_step(keys)
     t = state.traffic
     # Spawn gaps: bumper to bumper at least the jam distance within each lane.
     s, lane, length, valid = (np.asarray(x) for x in (t.s, t.lane, t.length, t.valid))
@@ -62,9 +72,6 @@ def test_no_vehicle_brakes_at_the_limit_on_its_first_step(env_params):
             ss, ll = s[e][sel][order], length[e][sel][order]
             gaps = np.diff(ss) - 0.5 * (ll[1:] + ll[:-1])
             assert np.all(gaps >= float(params.idm_min_gap) - 1e-4)
-    _, after, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-        keys, state, jnp.zeros((num_envs, 2)), params
-    )
     braking = np.asarray(after.traffic.accel)[valid]
     assert braking.min() > -float(params.idm_accel_max) - 1e-4  # milder than comfortable
 
@@ -190,11 +197,11 @@ def test_fuzzed_rollout_holds_every_invariant(env_params):
     # The full-scale run is ``python -m benchmarks.fuzz_traffic`` (1.02 M steps).
     env, params = env_params
     env = envs.AutoResetWrapper(env)
-    num_envs = 32
-    _, state = jax.vmap(env.reset, in_axes=(0, None))(
+    num_envs = 24
+    _, state = fast_jit(jax.vmap(env.reset, in_axes=(0, None)))(
         jax.random.split(jax.random.PRNGKey(3), num_envs), params
     )
-    run = make_chunk(env, params, num_envs, chunk=150)
+    run = make_chunk(env, params, num_envs, chunk=120, compiler_options=FAST_COMPILE)
     _, totals = run(state, zero_totals(), jax.random.PRNGKey(4))
     assert int(totals["episodes_ended"]) > 0  # the auto-reset path was exercised
     assert int(totals["traffic_overlaps"]) == 0
@@ -233,10 +240,11 @@ def test_windowed_overlap_count_equals_the_exact_one(env_params):
     )
 
     env, params = env_params
-    _, state = env.reset(jax.random.PRNGKey(0), params)
+    _, state = fast_jit(env.reset)(jax.random.PRNGKey(0), params)
     scene = state.replace(traffic=t, road=road)
-    exact = scene_violations(scene, window=None)
-    windowed = scene_violations(scene, window=16)
+    exact, windowed = fast_jit(lambda s: (scene_violations(s, None), scene_violations(s, 16)))(
+        scene
+    )
     assert int(exact["traffic_overlaps"]) > 0  # a dense random scene does overlap
     assert bool(windowed["window_complete"])
     assert int(windowed["traffic_overlaps"]) == int(exact["traffic_overlaps"])

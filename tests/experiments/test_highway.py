@@ -1,13 +1,37 @@
-"""The main job end to end on the smoke preset, its caching, resume and bad input."""
+"""The main job end to end on the smoke preset, its caching, resume and bad input; interrupts,
+failed start-ups and foreign or corrupt cached files (issue 16)."""
 
+import dataclasses
 import json
+import re
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
 
+import flax.serialization
 import jax
 import numpy as np
 import pytest
 
-from experiments import highway
-from experiments.pipeline import SUMMARY_NAMES, RunDirError, build_context, double_init, read_params
+from asap_jax.agents.sac import make_sac
+from asap_jax.files import FileValidationError
+from asap_jax.train import History
+from experiments import highway, pipeline
+from experiments.pipeline import (
+    SUMMARY_NAMES,
+    RunDirError,
+    StageInterrupted,
+    build_context,
+    double_init,
+    read_params,
+    recovery_sections,
+    stage_demos,
+    stage_evaluate,
+    stage_recovery,
+    stage_rl,
+    write_json,
+    write_recovered,
+)
 from experiments.presets import preset
 
 
@@ -129,3 +153,164 @@ def test_bad_options_fail_with_a_message(tmp_path, capsys):
     assert "num_seeds" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         highway.main(["--preset", "huge"])
+
+
+# ------------------------------------------------------------------ reliability (issue 16)
+
+
+@pytest.fixture(scope="module")
+def smoke_ctx(smoke_run):
+    return build_context(
+        preset("smoke"), smoke_run, resume=True, progress=False, log=lambda *_: None
+    )
+
+
+def _fake_run(calls, interrupted_in=()):
+    """Stands in for ``asap_jax.train.run``: no training; the stage whose folder is named in
+    ``interrupted_in`` reads as stopped by SIGINT (its checkpoint saved), the others finish
+    with the state they started from."""
+
+    def fake(train_config, env, env_params, agent, **kw):
+        calls.append(kw)
+        state = kw.get("init_state") or agent.init(kw["key"])
+        stopped = Path(kw["run_dir"]).name in interrupted_in
+        records = [{"chunk": 1, "env_steps": 8, "train/critic_loss": 1.0}]
+        return SimpleNamespace(agent=state), History(records=records, interrupted=stopped)
+
+    return fake
+
+
+def test_an_interrupted_critic_stage_writes_no_artifact_exits_130_and_resume_continues(
+    smoke_run, tmp_path, monkeypatch, capsys
+):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    for name in ("demos.npz", "recovered.npz", "actor.msgpack"):
+        shutil.copy(smoke_run / name, run_dir / name)
+    args = ["--preset", "smoke", "--run-dir", str(run_dir), "--no-progress"]
+    args += ["--critic-updates", "250"]  # 3 chunks of 100 updates
+    calls = []
+    monkeypatch.setattr(pipeline, "run", _fake_run(calls, interrupted_in=("critic",)))
+    assert highway.main(args) == 130
+    err = capsys.readouterr().err
+    ckpt_dir = run_dir / "critic" / "checkpoints"
+    assert f"interrupted during critic pretraining; checkpoint saved in {ckpt_dir}; rerun " in err
+    assert not (run_dir / "critic.msgpack").exists()
+
+    # What the old code left: the artifact of an interrupted stage beside a checkpoint of 1 of
+    # its 3 chunks. --resume must continue the training, not trust the artifact.
+    shutil.copy(smoke_run / "critic.msgpack", run_dir / "critic.msgpack")
+    (ckpt_dir / "chunk_00000001").mkdir(parents=True)
+    calls.clear()
+    monkeypatch.setattr(pipeline, "run", _fake_run(calls, interrupted_in=("asap_rl",)))
+    assert highway.main([*args, "--resume"]) == 130
+    captured = capsys.readouterr()
+    assert "written by an interrupted run (checkpoint after chunk 1 of 3)" in captured.out
+    assert "interrupted during asap_rl" in captured.err
+    critic_call, rl_call = calls
+    assert critic_call["resume"] and Path(critic_call["run_dir"]) == run_dir / "critic"
+    saved = flax.serialization.msgpack_restore((run_dir / "critic.msgpack").read_bytes())
+    np.testing.assert_array_equal(
+        jax.tree_util.tree_leaves(saved["critic"])[0],
+        jax.tree_util.tree_leaves(critic_call["init_state"].critic_params)[0],
+    )
+    assert not (run_dir / "asap_rl" / "final.msgpack").exists()
+
+
+def test_an_interrupted_rl_expert_writes_no_demonstrations(tmp_path, monkeypatch):
+    cfg = preset("smoke").replace(expert="rl")
+    lines = []
+    ctx = build_context(cfg, tmp_path, resume=False, progress=False, log=lines.append)
+    monkeypatch.setattr(pipeline, "run", _fake_run([], interrupted_in=("expert_rl",)))
+    with pytest.raises(StageInterrupted, match="RL expert training; checkpoint saved in"):
+        stage_demos(ctx)
+    assert not (tmp_path / "demos.npz").exists()
+    # Demonstrations the old code collected from an interrupted expert are not trusted.
+    (tmp_path / "demos.npz").write_bytes(b"left by an interrupted expert")
+    (tmp_path / "expert_rl" / "checkpoints" / "chunk_00000001").mkdir(parents=True)
+    with pytest.raises(StageInterrupted):
+        stage_demos(ctx)
+    assert any("written after an interrupted RL expert" in line for line in lines)
+
+
+def test_a_command_refused_at_start_up_leaves_nothing_that_blocks_the_fix(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    base = ["--preset", "smoke", "--run-dir", str(run_dir), "--no-progress"]
+    assert highway.main([*base, "--skill", "reference", "--horizon", "40"]) == 2
+    assert "40" in capsys.readouterr().err
+    assert highway.main([*base, "--observation", "bev", "--bev-size", "4"]) == 2
+    assert "size_px" in capsys.readouterr().err
+    assert not (run_dir / "config.json").exists()
+    # A directory holding only config.json (no stage wrote anything) is taken over.
+    run_dir.mkdir()
+    write_json(run_dir / "config.json", {"preset": "smoke", "horizon": 40})
+    lines = []
+    build_context(preset("smoke"), run_dir, resume=False, progress=False, log=lines.append)
+    assert any("replaced" in line for line in lines)
+    assert json.loads((run_dir / "config.json").read_text())["horizon"] == 10
+
+
+def test_a_run_with_work_under_another_config_is_refused_with_keys_and_what_to_delete(smoke_run):
+    with pytest.raises(RunDirError, match=r"(?s)horizon: 10 in config.json, 5 now.*delete "):
+        build_context(preset("smoke").replace(horizon=5), smoke_run, resume=True)
+
+
+def test_network_files_are_validated_against_this_runs_networks(smoke_ctx, smoke_run, tmp_path):
+    sac = smoke_ctx.sac
+    wide_cfg = dataclasses.replace(sac.config, hidden_sizes=(64, 64))
+    wide = make_sac(wide_cfg, sac.obs_shape, sac.obs_dtype, sac.action_size)
+    with pytest.raises(
+        FileValidationError, match=r"actor\.msgpack: leaf .*network width 32 but this run's"
+    ):
+        read_params(
+            smoke_run / "actor.msgpack",
+            jax.eval_shape(wide.init, jax.random.PRNGKey(0)).actor_params,
+        )
+    template = jax.eval_shape(sac.init, jax.random.PRNGKey(0)).actor_params
+    bad_files = {
+        "empty": b"",
+        "truncated": (smoke_run / "actor.msgpack").read_bytes()[:100],
+        "garbage": b"\xc1\xff not msgpack",
+        "list": flax.serialization.msgpack_serialize([1, 2]),
+    }
+    for name, data in bad_files.items():
+        bad = tmp_path / f"{name}.msgpack"
+        bad.write_bytes(data)
+        with pytest.raises(FileValidationError, match=re.escape(str(bad))):
+            read_params(bad, template)
+
+
+def test_a_recovered_file_of_another_skill_or_configuration_is_refused(smoke_ctx, tmp_path):
+    demos = stage_demos(smoke_ctx)
+    ctx = dataclasses.replace(smoke_ctx, run_dir=tmp_path)
+    with np.load(smoke_ctx.run_dir / "recovered.npz") as f:
+        data = {k: f[k] for k in f.files if k != "meta"}
+    path = tmp_path / "recovered.npz"
+    np.savez(path, **{**data, "action": data["action"][:, :3]})  # a 3-parameter run's file
+    with pytest.raises(
+        FileValidationError, match=r"recovered\.npz holds 3-parameter skills, but this run's"
+    ):
+        stage_recovery(ctx, demos)
+    np.savez(path, **data)
+    with pytest.raises(FileValidationError, match="older version of asap-jax"):
+        stage_recovery(ctx, demos)
+    other = recovery_sections(ctx.config.replace(recovery_batch=128), 4)
+    write_recovered(path, data, other)
+    with pytest.raises(FileValidationError, match=r"recovery_batch: 128 in file, 256 now"):
+        stage_recovery(ctx, demos)
+    path.write_bytes(b"")
+    with pytest.raises(FileValidationError, match=r"recovered\.npz is not a readable"):
+        stage_recovery(ctx, demos)
+
+
+def test_cached_demos_and_json_of_another_configuration_are_refused(smoke_ctx, tmp_path):
+    other = dataclasses.replace(smoke_ctx, config=smoke_ctx.config.replace(seed=3))
+    with pytest.raises(FileValidationError, match=r"(?s)demos\.npz was made with another.*seed"):
+        stage_demos(other)
+    with pytest.raises(FileValidationError, match=r"summary\.json was made by another run"):
+        stage_evaluate(other, None, None)
+    ctx = dataclasses.replace(smoke_ctx, run_dir=tmp_path)
+    shutil.copytree(smoke_ctx.run_dir / "asap_rl", tmp_path / "asap_rl")
+    (tmp_path / "asap_rl" / "history.json").write_bytes(b"\x00\xff")
+    with pytest.raises(FileValidationError, match=r"history\.json is not readable JSON"):
+        stage_rl(ctx, None)

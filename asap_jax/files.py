@@ -1,0 +1,211 @@
+"""Validated loading of the files a run leaves on disk (host side only).
+
+Every loader in the project raises `FileValidationError` (or a subclass: checkpoints'
+`asap_jax.checkpoint.CheckpointError`, demonstrations' `asap_jax.demos.DemoFileError`) whose
+message names the file, says what is wrong with it (truncated, not this kind of file, another
+format version, another configuration, a leaf of the wrong shape) and what to do. Low-level
+errors (`EOFError`, `UnicodeDecodeError`, msgpack, zip and JSON errors, `KeyError`, ...) never
+escape a loader without the path.
+
+Files that are derived from a configuration store a *fingerprint* of the configuration sections
+that produced them (`fingerprint`), so that a file copied from another run, or left by another
+version, is refused instead of being used silently.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import flax.serialization
+import jax
+import numpy as np
+
+from asap_jax.types import PyTree
+
+# Everything a corrupt, truncated or foreign file can make a parser raise.
+READ_ERRORS = (
+    OSError,
+    EOFError,
+    ValueError,  # json.JSONDecodeError, msgpack's errors, NumPy's format errors
+    zipfile.BadZipFile,
+    pickle.UnpicklingError,
+    UnicodeDecodeError,
+    KeyError,
+    IndexError,
+    AttributeError,
+    TypeError,
+)
+
+
+class FileValidationError(ValueError):
+    """A file on disk is unreadable, corrupt, of another format version or of another
+    configuration; the message names the file and what to do."""
+
+
+def canonical(value: Any) -> Any:
+    """``value`` (JSON-able: dicts, lists, tuples, numbers, strings) as it reads back from JSON."""
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+def fingerprint(sections: Any) -> str:
+    """A short stable hash of JSON-able configuration ``sections`` (16 hex digits)."""
+    text = json.dumps(canonical(sections), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def config_diff(saved: Any, current: Any, *, where: str = "file", prefix: str = "") -> list[str]:
+    """Human-readable differences between two JSON-able configurations, by dotted key."""
+    if isinstance(saved, dict) and isinstance(current, dict):
+        out = []
+        for k in sorted(set(saved) | set(current), key=str):
+            name = f"{prefix}.{k}" if prefix else str(k)
+            if k not in saved:
+                out.append(f"{name}: missing in {where}, now {current[k]!r}")
+            elif k not in current:
+                out.append(f"{name}: {saved[k]!r} in {where}, absent now")
+            else:
+                out.extend(config_diff(saved[k], current[k], where=where, prefix=name))
+        return out
+    return [] if saved == current else [f"{prefix}: {saved!r} in {where}, {current!r} now"]
+
+
+def check_fingerprint(
+    path: str | os.PathLike,
+    stored: dict[str, Any],
+    sections: Any,
+    *,
+    redo: str,
+    error: type[FileValidationError] = FileValidationError,
+) -> None:
+    """Refuses a file whose stored configuration is not ``sections``.
+
+    Args:
+        path: the file (for the message).
+        stored: its metadata; ``stored["fingerprint"]`` and ``stored["config"]`` as written.
+        sections: the configuration sections this run expects.
+        redo: what deleting the file makes the pipeline do (e.g. "recollect them").
+        error: the exception type raised.
+
+    Raises:
+        error: the file has no fingerprint (an older version wrote it) or another one.
+    """
+    if "fingerprint" not in stored:
+        raise error(
+            f"{path} was written by an older version of asap-jax (no configuration "
+            f"fingerprint); delete it to {redo}."
+        )
+    if stored["fingerprint"] == fingerprint(sections):
+        return
+    diff = config_diff(stored.get("config"), canonical(sections))
+    raise error(
+        f"{path} was made with another configuration (fingerprint {stored['fingerprint']}, "
+        f"this run {fingerprint(sections)}); it belongs to another run. Delete it to {redo}, "
+        "or use the run directory it came from. Differences:\n  " + "\n  ".join(diff or ["?"])
+    )
+
+
+def read_json(path: str | os.PathLike, expect: type | tuple[type, ...] = object) -> Any:
+    """The JSON in ``path``, of type ``expect``.
+
+    Raises:
+        FileValidationError: missing, unreadable, not JSON, or not an ``expect``.
+    """
+    path = Path(path)
+    try:
+        value = json.loads(path.read_text())
+    except READ_ERRORS as err:
+        raise FileValidationError(
+            f"{path} is not readable JSON ({type(err).__name__}: {err}); it is truncated or "
+            "not this run's file: delete it to redo what wrote it."
+        ) from err
+    if not isinstance(value, expect):
+        names = (
+            expect.__name__ if isinstance(expect, type) else "/".join(t.__name__ for t in expect)
+        )
+        raise FileValidationError(
+            f"{path} holds a JSON {type(value).__name__}, expected a {names}; it is not this "
+            "run's file: delete it to redo what wrote it."
+        )
+    return value
+
+
+def _shape(x: Any) -> tuple[int, ...]:
+    return tuple(x.shape) if hasattr(x, "shape") else np.shape(x)
+
+
+def _leaf_text(x: Any) -> str:
+    return f"{np.dtype(x.dtype)}{list(_shape(x))}"
+
+
+def check_tree(saved: PyTree, template: PyTree, *, path: str | os.PathLike, what: str) -> None:
+    """Raises FileValidationError at the first leaf where ``saved`` and ``template`` differ in
+    path, shape or dtype (``saved`` as restored from the file, ``template`` this run's)."""
+    saved_leaves = dict(
+        (jax.tree_util.keystr(p), x) for p, x in jax.tree_util.tree_leaves_with_path(saved)
+    )
+    want_leaves = dict(
+        (jax.tree_util.keystr(p), x) for p, x in jax.tree_util.tree_leaves_with_path(template)
+    )
+    for name, want in want_leaves.items():
+        if name not in saved_leaves:
+            raise FileValidationError(
+                f"{path} is not a {what} of this run: it has no leaf {name} (it holds "
+                f"{len(saved_leaves)} leaves, this run's {what} {len(want_leaves)}; another "
+                "architecture?). Delete it to redo the stage."
+            )
+        got = saved_leaves[name]
+        if not hasattr(got, "shape") or not hasattr(got, "dtype"):
+            raise FileValidationError(
+                f"{path}: leaf {name} is a {type(got).__name__}, not an array. Delete the file "
+                "to redo the stage."
+            )
+        if _shape(got) != _shape(want) or np.dtype(got.dtype) != np.dtype(want.dtype):
+            hint = ""
+            axes = [(a, b) for a, b in zip(_shape(got), _shape(want), strict=False) if a != b]
+            if len(_shape(got)) == len(_shape(want)) and len(axes) == 1:
+                hint = f" (network width {axes[0][0]} but this run's config expects {axes[0][1]})"
+            raise FileValidationError(
+                f"{path}: leaf {name} is {_leaf_text(got)} in the file but {_leaf_text(want)} in "
+                f"this run's {what}{hint}; it was written with another configuration. Delete it "
+                "to redo the stage."
+            )
+    extra = sorted(set(saved_leaves) - set(want_leaves))
+    if extra:
+        raise FileValidationError(
+            f"{path} is not a {what} of this run: it has the extra leaf {extra[0]} (another "
+            "architecture?). Delete it to redo the stage."
+        )
+
+
+def load_params(path: str | os.PathLike, template: PyTree, *, what: str = "network") -> PyTree:
+    """Network parameters saved as ``flax.serialization.to_bytes(params)``, checked against
+    ``template`` (tree structure, every leaf's shape and dtype) before they are used.
+
+    Raises:
+        FileValidationError: unreadable, truncated, not msgpack, or another network.
+    """
+    path = Path(path)
+    try:
+        state = flax.serialization.msgpack_restore(path.read_bytes())
+    except READ_ERRORS as err:
+        raise FileValidationError(
+            f"{path} is not a readable {what} file ({type(err).__name__}: {err}); it is "
+            "truncated or corrupt: delete it to redo the stage."
+        ) from err
+    if not isinstance(state, dict):
+        raise FileValidationError(
+            f"{path} holds a {type(state).__name__}, not {what} parameters; delete it to redo "
+            "the stage."
+        )
+    expected = flax.serialization.to_state_dict(template)
+    check_tree(state, expected, path=path, what=what)
+    try:
+        return flax.serialization.from_state_dict(template, state)
+    except READ_ERRORS as err:  # pragma: no cover - check_tree already compared every leaf
+        raise FileValidationError(f"{path} does not fit this run's {what} ({err}).") from err

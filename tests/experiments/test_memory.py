@@ -1,0 +1,71 @@
+"""Start-up memory check of every pipeline stage (issue 16): arithmetic only, nothing allocated."""
+
+import jax
+import numpy as np
+import pytest
+
+from asap_jax.agents.replay import replay_memory_bytes
+from asap_jax.train import replay_item_spec
+from experiments import highway, memory
+from experiments.pipeline import build_context
+from experiments.presets import preset
+
+GIB = 2**30
+
+
+@pytest.fixture(scope="module")
+def paper_needs():
+    return {n.stage: n for n in memory.pipeline_needs(preset("paper"))}
+
+
+def test_the_paper_preset_needs_are_the_replay_formulas(paper_needs):
+    obs = jax.ShapeDtypeStruct((200, 200, 5), np.uint8)
+    item = replay_item_spec(obs, 4)
+    assert paper_needs["critic"].bytes == replay_memory_bytes(100_000, item)
+    assert paper_needs["asap_rl"].bytes == replay_memory_bytes(100_000, item, 3)
+    assert paper_needs["critic"].bytes / GIB == pytest.approx(37.26, abs=0.01)
+    assert paper_needs["asap_rl"].bytes / GIB == pytest.approx(111.77, abs=0.01)
+    assert list(paper_needs) == [
+        "demos",
+        "recovery",
+        "actor",
+        "critic",
+        "asap_rl",
+        "evaluate",
+    ]
+
+
+def test_the_paper_preset_is_refused_at_start_up_with_every_stage_listed(
+    paper_needs, tmp_path, capsys
+):
+    with pytest.raises(MemoryError) as info:
+        memory.check_needs(paper_needs.values(), available=24 * GIB, where="host RAM")
+    msg = str(info.value)
+    assert "critic pretraining: 37.3 GiB, asap_rl: 111.8 GiB" in msg
+    assert "available: 24.0 GiB of host RAM" in msg
+    assert "Too big: critic pretraining, asap_rl" in msg
+    memory.check_needs(paper_needs.values(), available=200 * GIB)  # fits a big machine
+
+    # build_context refuses before config.json exists, after printing one line per stage.
+    run_dir = tmp_path / "paper"
+    lines = []
+    with pytest.raises(MemoryError, match=r"critic pretraining: 37\.3 GiB"):
+        build_context(
+            preset("paper"), run_dir, resume=False, log=lines.append, available_memory=8 * GIB
+        )
+    assert not (run_dir / "config.json").exists()
+    assert lines[0].startswith("memory per stage (available: 8.0 GiB")
+    assert any(line.split()[:2] == ["critic", "pretraining"] for line in lines[1:])
+
+
+def test_the_cli_exits_2_on_a_refusal(tmp_path, monkeypatch, capsys):
+    # The smoke preset on the full 200 x 200 BEV: 2 seeds x 512 transitions x 400 KB = 0.38 GiB.
+    monkeypatch.setattr(
+        "experiments.pipeline.available_memory_bytes", lambda: (GIB * 3 // 10, "host RAM")
+    )
+    args = ["--preset", "smoke", "--run-dir", str(tmp_path / "r"), "--no-progress"]
+    assert highway.main([*args, "--observation", "bev", "--bev-size", "200"]) == 2
+    captured = capsys.readouterr()
+    assert "Too big: asap_rl." in captured.err
+    assert "asap_rl" in captured.out  # the per-stage table came first
+    assert not (tmp_path / "r" / "config.json").exists()
