@@ -202,8 +202,7 @@ def lane_occupancy(
     lane: jax.Array,
     max_lanes: int,
     *,
-    length: jax.Array | None = None,
-    rel_heading: jax.Array | None = None,
+    half_extent: jax.Array | None = None,
 ) -> jax.Array:
     """Lanes each vehicle occupies: those its body overlaps, plus the lane it changes into.
 
@@ -213,9 +212,9 @@ def lane_occupancy(
         width: (M,) body widths, m.
         lane: (M,) int32 lanes the vehicles drive in or change into.
         max_lanes: static number of lane slots.
-        length: (M,) body lengths in m; with ``rel_heading``, the lateral extent of a body turned
-            off the lane is used (otherwise the body is taken as aligned with the lane).
-        rel_heading: (M,) heading relative to the road, rad.
+        half_extent: (M,) lateral half extent of each body in m; a body turned by ψ off the
+            lane reaches ``0.5 (width cos ψ + length |sin ψ|)`` to either side. Defaults to
+            ``width / 2`` (bodies aligned with the lane).
 
     Returns:
         (M, max_lanes) bool.
@@ -223,9 +222,7 @@ def lane_occupancy(
     lanes = jnp.arange(max_lanes)
     lo = lanes * road.lane_width
     hi = lo + road.lane_width
-    half = 0.5 * width
-    if length is not None and rel_heading is not None:
-        half = 0.5 * (width * jnp.cos(rel_heading) + length * jnp.abs(jnp.sin(rel_heading)))
+    half = 0.5 * width if half_extent is None else half_extent
     margin = 0.2  # m, a body that only grazes a lane line does not occupy the next lane
     touch = (d[:, None] + half[:, None] - margin > lo[None, :]) & (
         d[:, None] - half[:, None] + margin < hi[None, :]
@@ -248,7 +245,8 @@ def _idm(params: EnvParams, speed, desired, gap, approach):
 
 
 def _wrap(angle: jax.Array) -> jax.Array:
-    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+    """``angle`` in [-π, π) without trigonometric calls."""
+    return angle - 2.0 * jnp.pi * jnp.floor((angle + jnp.pi) / (2.0 * jnp.pi))
 
 
 def _gather(values: jax.Array, index: jax.Array, fill: float) -> jax.Array:
@@ -297,13 +295,13 @@ def step_traffic(
     lane = jnp.append(traffic.lane, road_lib.lane_index(road, ego_d))
     desired = jnp.append(lane_speeds[traffic.lane], ego_speed)  # the ego "desires" its speed
     rel_heading = _wrap(traffic.heading - road_lib.heading_at(road, traffic.s))
-    # The ego's body is taken as aligned with the lane (its lane test uses its centre only).
-    occ_heading = jnp.append(rel_heading, 0.0)
+    sin_rel, cos_rel = jnp.sin(rel_heading), jnp.cos(rel_heading)
+    half_extent = 0.5 * (traffic.width * cos_rel + traffic.length * jnp.abs(sin_rel))
+    # The ego's body is taken as aligned with the lane.
+    half_extent = jnp.append(half_extent, 0.5 * ego_width)
 
     order, rank = sort_by_position(s, present)
-    occupied = lane_occupancy(
-        road, d, width, lane, max_lanes, length=length, rel_heading=occ_heading
-    )
+    occupied = lane_occupancy(road, d, width, lane, max_lanes, half_extent=half_extent)
     occupied = occupied & present[:, None]
     links = lane_links(order, rank, occupied)
     in_lane = neighbours(links, s, length, lane)
@@ -316,7 +314,7 @@ def step_traffic(
 
     # The lateral reference point is the middle of the rear bumper: a turning body pivots about
     # its rear, so the rear never swings out of the lane being left.
-    d_rear = traffic.d - 0.5 * traffic.length * jnp.sin(rel_heading)
+    d_rear = traffic.d - 0.5 * traffic.length * sin_rel
 
     # MOBIL towards the left (+1) and right (-1) lanes.
     settled = (jnp.abs(d_rear - road_lib.lane_center(road, traffic.lane)) < 0.2) & (
@@ -400,8 +398,9 @@ def step_traffic(
     wanted = jnp.arctan(jnp.clip(error / length_scale, -max_slope, max_slope))
     max_turn = params.lane_change_max_curvature * travelled
     new_rel_heading = rel_heading + jnp.clip(wanted - rel_heading, -max_turn, max_turn)
-    new_d_rear = d_rear + jnp.tan(new_rel_heading) * travelled
-    new_d = new_d_rear + 0.5 * traffic.length * jnp.sin(new_rel_heading)
+    new_sin, new_cos = jnp.sin(new_rel_heading), jnp.cos(new_rel_heading)
+    new_d_rear = d_rear + new_sin / new_cos * travelled
+    new_d = new_d_rear + 0.5 * traffic.length * new_sin
     valid = traffic.valid & (new_s - 0.5 * traffic.length < road.length)
     xy = road_lib.to_world(road, new_s, new_d)
     heading = road_lib.heading_at(road, new_s) + new_rel_heading
