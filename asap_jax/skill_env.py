@@ -27,7 +27,7 @@ from typing import Any, Literal
 import jax
 import jax.numpy as jnp
 
-from asap_jax import skills
+from asap_jax import SKILL_GYM_ID, skills
 from asap_jax.skills import reference as reference_skills
 from envs import ego as ego_lib
 from envs import validation
@@ -223,15 +223,13 @@ def make_skill_env(
     return SkillEnv(env, skill=skill, horizon=horizon), params
 
 
-SKILL_GYM_ID = "asap_jax/HighwaySkill-v0"
-
-
 def register_gym() -> None:
     """Register ``asap_jax/HighwaySkill-v0`` with Gymnasium (paper skills, vector observation).
 
-    ``gymnasium.make(SKILL_GYM_ID, skill=..., horizon=..., **env_overrides)`` then builds a
-    ``SkillEnv`` through ``make_skill_env``.
+    ``import asap_jax`` already does this; the function is kept for code that registered
+    explicitly. ``gymnasium.make(SKILL_GYM_ID, skill=..., horizon=..., **env_overrides)`` builds
+    a ``SkillEnv`` through ``make_skill_env``.
     """
-    from envs.gym_adapter import register_env
+    from envs.gym_ids import register_env
 
     register_env(SKILL_GYM_ID, "asap_jax.skill_env:make_skill_env", skill="paper", horizon=10)

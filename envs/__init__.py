@@ -1,5 +1,8 @@
 """Driving environments as pure JAX functions.
 
+Importing the package registers the Gymnasium ids ``asap_jax/Highway-v0`` and
+``asap_jax/HighwayBEV-v0`` (``envs.gym_ids``).
+
 ``envs.make("highway", **overrides) -> (env, params)``; ``overrides`` may name any field of
 ``HighwayConfig`` (static: shapes, episode generation) or ``EnvParams`` (traced: behaviour gains,
 speeds, reward weights).
@@ -12,6 +15,7 @@ from typing import Any
 
 import jax.numpy as jnp
 
+from envs.gym_ids import register_highway_envs
 from envs.highway.config import (
     BEVConfig,
     EnvParams,
@@ -42,6 +46,10 @@ __all__ = [
 ]
 
 _ENVS = {"highway": (HighwayEnv, HighwayConfig)}
+
+# Importing the package registers its Gymnasium ids (``envs.gym_ids``); the simulator behind
+# them is built only by ``gymnasium.make``.
+register_highway_envs()
 
 
 def registered() -> tuple[str, ...]:

@@ -5,7 +5,7 @@
 terminated, truncated, info)``, ``action_size``, ``observation_shape`` and ``observation_dtype``.
 ``reset`` and ``step`` are jitted once per adapter; the host sees NumPy arrays and Python scalars.
 
-Registered ids (``register_highway_envs``, run on ``import envs.gym_adapter``):
+Registered ids (``envs.gym_ids``, registered by ``import envs``):
 
     asap_jax/Highway-v0      control space [steer, accel], vector observation
     asap_jax/HighwayBEV-v0   control space [steer, accel], (200, 200, 5) uint8 BEV observation
@@ -27,13 +27,27 @@ import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
 
+from envs.gym_ids import (
+    ENTRY_POINT,
+    HIGHWAY_BEV_ID,
+    HIGHWAY_ID,
+    register_env,
+    register_highway_envs,
+)
 from envs.highway.config import HighwayConfig
 from envs.highway.state import EnvState
 from envs.render import render_rgb
 
-ENTRY_POINT = "envs.gym_adapter:make_gym_env"
-HIGHWAY_ID = "asap_jax/Highway-v0"
-HIGHWAY_BEV_ID = "asap_jax/HighwayBEV-v0"
+__all__ = [
+    "ENTRY_POINT",
+    "HIGHWAY_BEV_ID",
+    "HIGHWAY_ID",
+    "FunctionalGymEnv",
+    "make_gym_env",
+    "register_env",
+    "register_highway_envs",
+]
+
 
 # Attribute names under which a wrapping state or env keeps the highway one.
 _NESTED_FIELDS = ("inner", "env_state", "state", "env", "base_env")
@@ -200,37 +214,3 @@ def make_gym_env(
         raise ValueError(f"factory must look like 'package.module:function', got {factory!r}.")
     env, params = getattr(importlib.import_module(module_name), attr)(**kwargs)
     return FunctionalGymEnv(env, params, render_mode=render_mode)
-
-
-def register_env(
-    env_id: str, factory_path: str, *, force: bool = False, **kwargs: Any
-) -> gymnasium.envs.registration.EnvSpec:
-    """Register a Gymnasium id for a functional env built by ``factory_path``.
-
-    Args:
-        env_id: Gymnasium id, e.g. ``"asap_jax/HighwaySkill-v0"``.
-        factory_path: ``"module:function"`` returning ``(env, params)``; called with ``kwargs``
-            merged with those given to ``gymnasium.make``.
-        force: register again over an existing id (otherwise an existing id is kept).
-        **kwargs: default keyword arguments of the factory.
-
-    Returns:
-        The registered ``EnvSpec``.
-    """
-    if env_id in gymnasium.registry and not force:
-        return gymnasium.spec(env_id)
-    if env_id in gymnasium.registry:
-        del gymnasium.registry[env_id]
-    gymnasium.register(
-        id=env_id, entry_point=ENTRY_POINT, kwargs={"factory": factory_path, **kwargs}
-    )
-    return gymnasium.spec(env_id)
-
-
-def register_highway_envs() -> None:
-    """Register ``asap_jax/Highway-v0`` (vector obs) and ``asap_jax/HighwayBEV-v0`` (BEV obs)."""
-    register_env(HIGHWAY_ID, "envs:make", name="highway", observation="vector")
-    register_env(HIGHWAY_BEV_ID, "envs:make", name="highway", observation="bev")
-
-
-register_highway_envs()

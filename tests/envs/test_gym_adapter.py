@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
+from pathlib import Path
+
 import gymnasium
 import jax
 import jax.numpy as jnp
@@ -166,3 +171,21 @@ def test_rgb_rendering_needs_a_highway_env():
         FunctionalGymEnv(*make_toy(), render_mode="rgb_array")
     with pytest.raises(ValueError, match="render_mode"):
         FunctionalGymEnv(*make_toy(), render_mode="human")
+
+
+def test_readme_gymnasium_example_runs_in_a_fresh_interpreter():
+    # The ids are registered by importing the package: no extra call, no test-suite state.
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    example = next(b for b in blocks if "gymnasium.make(" in b)
+    check = (
+        "\nassert obs.shape == env.observation_space.shape and skill_env.action_space.shape == (4,)"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", example + check],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
