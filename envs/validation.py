@@ -71,6 +71,14 @@ def _unit(unit: str | None) -> str:
     return f" ({unit})" if unit else ""
 
 
+def _allowed(
+    lo: float | None, hi: float | None, lo_open: bool, hi_open: bool, unit: str | None
+) -> str:
+    """ "a finite number > 0 (m)" and the like, for messages."""
+    bound = _bounds(lo, hi, lo_open, hi_open)
+    return "a finite number" + (f" {bound}" if bound else "") + _unit(unit)
+
+
 def is_number(value: Any) -> bool:
     """A real scalar (Python or NumPy int/float), not a bool."""
     return isinstance(value, int | float | np.integer | np.floating) and not isinstance(
@@ -122,9 +130,7 @@ def check_number(
     """
     if allow_none and value is None:
         return value
-    allowed = " ".join(
-        s for s in ("a finite number", _bounds(lo, hi, lo_open, hi_open)) if s
-    ) + _unit(unit)
+    allowed = _allowed(lo, hi, lo_open, hi_open, unit)
     if allow_none:
         allowed += " or None"
     if not is_number(value):
@@ -296,9 +302,7 @@ def check_array(
 
     if isinstance(value, jax.core.Tracer):
         return
-    allowed = " ".join(
-        s for s in ("a finite number", _bounds(lo, hi, lo_open, hi_open)) if s
-    ) + _unit(unit)
+    allowed = _allowed(lo, hi, lo_open, hi_open, unit)
     if isinstance(value, bool | np.bool_ | str | bytes):
         raise ConfigTypeError(f"{owner}.{name} must be {allowed}, {_got(value, True)}")
     try:

@@ -290,6 +290,27 @@ def _unfinished_chunks(ckpt_dir: Path, num_chunks: int) -> int | None:
     return done if done < num_chunks else None
 
 
+def _cached_result(
+    ctx: Context, path: Path, ckpt_dir: Path | None, num_chunks: int, label: str
+) -> bool:
+    """Whether the stage result ``path`` can be used as cached.
+
+    A result next to a training checkpoint short of ``num_chunks`` was written by an
+    interrupted run of an older version (which saved results on interrupt): it is ignored, with
+    a message, and the training continues from the checkpoint.
+    """
+    if not path.exists():
+        return False
+    unfinished = None if ckpt_dir is None else _unfinished_chunks(ckpt_dir, num_chunks)
+    if unfinished is None:
+        return True
+    ctx.log(
+        f"{label}: {path.name} was written by an interrupted run (checkpoint after chunk "
+        f"{unfinished} of {num_chunks}); ignoring it and continuing the training"
+    )
+    return False
+
+
 @dataclasses.dataclass
 class Context:
     """What every stage needs: config, environments, agent, output folder and a logger."""
@@ -490,16 +511,8 @@ def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
         ctx.stage, ctx.stage_dir = "RL expert training", expert_dir
     template = ctx.env.reset_state(jax.random.PRNGKey(0), ctx.env_params)
     sections = demos_sections(cfg)
-    unfinished = None
-    if cfg.expert == "rl":
-        unfinished = _unfinished_chunks(expert_dir / "checkpoints", expert_train.num_chunks)
-    if path.exists() and unfinished is not None:
-        ctx.log(
-            f"[1/6] demonstrations: {path.name} was written after an interrupted RL expert "
-            f"(checkpoint after chunk {unfinished} of {expert_train.num_chunks}); ignoring it "
-            "and continuing the expert's training"
-        )
-    elif path.exists():
+    expert_ckpts = expert_dir / "checkpoints" if cfg.expert == "rl" else None
+    if _cached_result(ctx, path, expert_ckpts, expert_train.num_chunks, "[1/6] demonstrations"):
         demos = demos_lib.load(path, template, config=sections)
         ctx.log(f"[1/6] demonstrations: cached {path.name} ({demos.num_episodes} episodes)")
         return demos
@@ -701,14 +714,8 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
     fresh = ctx.sac.init(jax.random.PRNGKey(cfg.seed + 4))
     template = {"critic": fresh.critic_params, "target": fresh.target_critic_params}
     train_cfg = _train_config(cfg.critic_train, cfg.critic_pretrain_updates)
-    unfinished = _unfinished_chunks(stage_dir / "checkpoints", train_cfg.num_chunks)
-    if path.exists() and unfinished is not None:
-        ctx.log(
-            f"[4/6] critic pretraining: {path.name} was written by an interrupted run "
-            f"(checkpoint after chunk {unfinished} of {train_cfg.num_chunks}); ignoring it and "
-            "continuing the training"
-        )
-    elif path.exists():
+    ckpts = stage_dir / "checkpoints"
+    if _cached_result(ctx, path, ckpts, train_cfg.num_chunks, "[4/6] critic pretraining"):
         saved = read_params(path, template, "critic networks")
         ctx.log(f"[4/6] critic pretraining: cached {path.name}")
         return saved["critic"], saved["target"]

@@ -230,7 +230,11 @@ def test_an_interrupted_rl_expert_writes_no_demonstrations(tmp_path, monkeypatch
     (tmp_path / "expert_rl" / "checkpoints" / "chunk_00000001").mkdir(parents=True)
     with pytest.raises(StageInterrupted):
         stage_demos(ctx)
-    assert any("written after an interrupted RL expert" in line for line in lines)
+    assert any(
+        line.startswith("[1/6] demonstrations: demos.npz was written by an interrupted run")
+        and "checkpoint after chunk 1 of" in line
+        for line in lines
+    )
 
 
 def test_a_command_refused_at_start_up_leaves_nothing_that_blocks_the_fix(tmp_path, capsys):
