@@ -26,7 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from asap_jax.experts import RuleExpertConfig, expert_action
-from asap_jax.files import FileValidationError, canonical, check_fingerprint, fingerprint
+from asap_jax.files import (
+    READ_ERRORS,
+    FileValidationError,
+    canonical,
+    check_fingerprint,
+    fingerprint,
+)
 from envs import validation
 from envs.ego import bicycle_step
 from envs.highway.state import EnvState
@@ -317,11 +323,17 @@ def load(path: str | os.PathLike, scene_template: Any, config: Any = None) -> De
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
-    except Exception as err:  # zipfile, OSError, ValueError: all mean "not a readable npz"
-        raise DemoFileError(f"{path} is not a readable demonstration file ({err}).") from err
+    except READ_ERRORS as err:  # zipfile, OSError, EOFError, ValueError: "not a readable npz"
+        raise DemoFileError(
+            f"{path} is not a readable demonstration file ({type(err).__name__}: {err}); it is "
+            "truncated or corrupt: delete it to collect the demonstrations again."
+        ) from err
     for name in ("states", "controls", "lengths", "success", "metadata"):
         if name not in data:
-            raise DemoFileError(f"{path} lacks the array {name!r}; is it a demonstration file?")
+            raise DemoFileError(
+                f"{path} lacks the array {name!r}: it is not a demonstration file; delete it to "
+                "collect the demonstrations again."
+            )
     try:
         meta = json.loads(str(data["metadata"]))
     except (ValueError, TypeError) as err:  # JSONDecodeError is a ValueError

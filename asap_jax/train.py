@@ -1007,7 +1007,7 @@ def run(
             for c in range(start_chunk, train_config.num_chunks):
                 t0 = time.perf_counter()
                 state, metrics = compiled_chunk(state)
-                metrics = jax.block_until_ready(metrics)
+                metrics = jax.device_get(metrics)  # one transfer for the check and the log
                 wall = time.perf_counter() - t0
                 record: dict[str, Any] = {"chunk": c + 1}
                 env_steps = np.asarray(metrics.pop("env_steps"))
