@@ -17,11 +17,9 @@ time is reported apart; every timing blocks until the result is ready and is rep
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import functools
-import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -31,39 +29,46 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 
 import envs
+from benchmarks.common import run_times, time_jitted, write_result
 from envs import raster
 
 RESULTS = Path(__file__).resolve().parent / "results" / "bev_throughput.json"
 DENSE_MAX_BATCH = 64  # the dense method needs N·S² work per observation; larger batches only wait
 
 
-def _time_calls(fn, args, repeats: int, min_seconds: float) -> list[float]:
-    """Calls per second of ``fn(*args)``, one figure per repeat."""
-    rates = []
-    for _ in range(repeats):
-        calls, start = 0, time.perf_counter()
-        while True:
-            jax.block_until_ready(fn(*args))
-            calls += 1
-            elapsed = time.perf_counter() - start
-            if elapsed >= min_seconds:
-                break
-        rates.append(calls / elapsed)
-    return rates
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Options of the BEV throughput benchmark."""
+
+    batch_sizes: tuple[int, ...] = (1, 16, 64, 256)
+    """observations per call, one row each"""
+    repeats: int = 5
+    """timing repeats per row"""
+    min_seconds: float = 1.0
+    """seconds per repeat"""
+    skip_highway_env: bool = False
+    """do not measure highway-env's image observation"""
+    out: Path = RESULTS
+    """JSON result file"""
+
+    def __post_init__(self) -> None:
+        if not self.batch_sizes or min(self.batch_sizes) < 1:
+            raise ValueError(f"--batch-sizes needs values >= 1, got {self.batch_sizes}")
+        if self.repeats < 1 or self.min_seconds < 0:
+            raise ValueError("--repeats must be >= 1 and --min-seconds >= 0")
 
 
 def _compile_and_time(fn, args, batch: int, repeats: int, min_seconds: float) -> dict[str, Any]:
-    start = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    compile_s = time.perf_counter() - start
-    rates = [batch * r for r in _time_calls(fn, args, repeats, min_seconds)]
+    """Compile time and observations (or steps) per second of ``fn(*args)`` over a batch."""
+    timing = time_jitted(fn, *args, repeats=repeats, min_seconds=min_seconds)
     return {
-        "compile_s": compile_s,
-        "per_s_median": statistics.median(rates),
-        "per_s_min": min(rates),
-        "per_s_max": max(rates),
+        "compile_s": timing.compile_s,
+        "per_s_median": batch / timing.run_s_median,
+        "per_s_min": batch / timing.run_s_max,
+        "per_s_max": batch / timing.run_s_min,
     }
 
 
@@ -117,7 +122,8 @@ def bench_highway_env(repeats: int, min_seconds: float) -> dict[str, Any]:
     obs, _ = env.reset(seed=0)
     reset_s = time.perf_counter() - start
     observation_type = env.unwrapped.observation_type
-    observe_rates = _time_calls(observation_type.observe, (), repeats, min_seconds)
+    observe_times, _ = run_times(observation_type.observe, repeats=repeats, min_seconds=min_seconds)
+    observe_rates = [1.0 / t for t in observe_times]
     step_rates = []
     for _ in range(repeats):
         calls, start = 0, time.perf_counter()
@@ -153,13 +159,12 @@ def _format_row(row: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16, 64, 256])
-    parser.add_argument("--repeats", type=int, default=5, help="timing repeats per row")
-    parser.add_argument("--min-seconds", type=float, default=1.0, help="seconds per repeat")
-    parser.add_argument("--skip-highway-env", action="store_true")
-    parser.add_argument("--out", type=Path, default=RESULTS)
-    args = parser.parse_args(argv)
+    args = tyro.cli(
+        Args,
+        args=argv,
+        prog="python -m benchmarks.bev_throughput",
+        description=__doc__.splitlines()[0],
+    )
 
     env, params = envs.make("highway", observation="bev")
     obs_shape = env.observation_shape
@@ -178,20 +183,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(header)
     print("-" * len(header))
-    rows = bench_bev(args.batch_sizes, args.repeats, args.min_seconds)
+    rows = bench_bev(list(args.batch_sizes), args.repeats, args.min_seconds)
 
     result: dict[str, Any] = {
         "command": " ".join(
             ["python", "-m", "benchmarks.bev_throughput", *(sys.argv[1:] if argv is None else argv)]
         ),
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "jax": jax.__version__,
-            "backend": jax.devices()[0].platform,
-            "load_average_1min_at_end": os.getloadavg()[0],
-        },
         "observation_shape": list(obs_shape),
         "bytes_per_observation": bytes_per_obs,
         "bytes_per_env_state": bytes_per_state,
@@ -223,9 +220,7 @@ def main(argv: list[str] | None = None) -> None:
         if single is not None:
             result["ratio_batch1_vs_highway_env_observe"] = single / peer["observe_per_s_median"]
             print(f"ratio at batch 1: {result['ratio_batch1_vs_highway_env_observe']:,.1f}x")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

@@ -1,48 +1,115 @@
-"""Shared pieces of the benchmark scripts: timing, machine description, table and JSON output."""
+"""The benchmark harness: timing with compile time apart, a Markdown table, JSON results.
+
+Every script in ``benchmarks/`` times with :func:`time_jitted` (or :func:`run_times` for code
+that compiles nothing), prints with :func:`print_table` and writes with :func:`write_result`,
+which records the machine in the schema of :func:`asap_jax.io.machine_info`.
+"""
 
 from __future__ import annotations
 
-import json
-import os
+import statistics
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 
+from asap_jax.io import machine_info, write_json_atomic
 
-def machine() -> dict[str, Any]:
-    """What the numbers were measured on (the comparison reports' description plus devices)."""
-    from experiments.compare import machine_info
-
-    return {**machine_info(), "devices": [str(d) for d in jax.devices()]}
+__all__ = ["Timing", "print_table", "run_times", "time_jitted", "write_result"]
 
 
-def block(tree: Any) -> Any:
-    """Wait for every array in ``tree``."""
-    return jax.block_until_ready(tree)
+class Timing(NamedTuple):
+    """What :func:`time_jitted` measured.
+
+    Attributes:
+        compile_s: s to trace, lower and compile (see :func:`time_jitted`).
+        run_s_median: median s per call over the repeats.
+        run_s_min: fastest repeat, s per call.
+        run_s_max: slowest repeat, s per call.
+        result: the output of the last call (ready).
+    """
+
+    compile_s: float
+    run_s_median: float
+    run_s_min: float
+    run_s_max: float
+    result: Any
+
+    def as_dict(self) -> dict[str, float]:
+        """The four timings, for a JSON result."""
+        return {k: v for k, v in self._asdict().items() if k != "result"}
 
 
-def time_call(fn: Callable[[], Any], repeats: int = 3) -> tuple[float, float]:
-    """Run ``fn`` once to compile and warm up, then ``repeats`` times.
+def run_times(
+    fn: Callable[..., Any], *args: Any, repeats: int = 3, min_seconds: float = 0.0
+) -> tuple[list[float], Any]:
+    """Seconds per call of ``fn(*args)``, one figure per repeat, each blocking on the result.
+
+    Args:
+        fn: the callable (already compiled and warm, if it compiles).
+        *args: its arguments, the same for every call.
+        repeats: number of figures.
+        min_seconds: each repeat calls ``fn`` until this many s have passed (at least once) and
+            reports the mean time per call.
 
     Returns:
-        ``(compile_seconds, best_seconds)``: the first call's time and the fastest repeat.
+        ``(seconds_per_call, result)``: ``repeats`` figures and the last call's output.
     """
-    start = time.perf_counter()
-    block(fn())
-    compile_s = time.perf_counter() - start
-    best = float("inf")
+    times, result = [], None
     for _ in range(repeats):
-        start = time.perf_counter()
-        block(fn())
-        best = min(best, time.perf_counter() - start)
-    return compile_s, best
+        calls, start = 0, time.perf_counter()
+        while True:
+            result = jax.block_until_ready(fn(*args))
+            calls += 1
+            elapsed = time.perf_counter() - start
+            if elapsed >= min_seconds:
+                break
+        times.append(elapsed / calls)
+    return times, result
+
+
+def time_jitted(
+    fn: Callable[..., Any], *args: Any, repeats: int = 3, min_seconds: float = 0.0
+) -> Timing:
+    """Compile time and run time of ``fn(*args)``, apart.
+
+    A ``jax.jit`` function is compiled ahead of time for ``args`` (``fn.lower(*args).compile()``,
+    timed as ``compile_s``), run once untimed, then timed as the compiled program. Any other
+    callable (e.g. Python that calls jitted functions) is called once, and ``compile_s`` is that
+    first call's time minus the median run time.
+
+    Args:
+        fn: a jitted function or any callable returning JAX values.
+        *args: its arguments, the same for every call.
+        repeats: timed repeats (>= 1).
+        min_seconds: minimum s per repeat (see :func:`run_times`).
+
+    Returns:
+        A :class:`Timing`.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}.")
+    lower = getattr(fn, "lower", None)
+    start = time.perf_counter()
+    if lower is not None:
+        fn = lower(*args).compile()
+        compile_s = time.perf_counter() - start
+        jax.block_until_ready(fn(*args))
+    else:
+        jax.block_until_ready(fn(*args))
+        compile_s = None
+        first_s = time.perf_counter() - start
+    times, result = run_times(fn, *args, repeats=repeats, min_seconds=min_seconds)
+    median = statistics.median(times)
+    if compile_s is None:
+        compile_s = max(first_s - median, 0.0)
+    return Timing(compile_s, median, min(times), max(times), result)
 
 
 def print_table(title: str, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
-    """Print a Markdown table (so it pastes straight into the README)."""
+    """Prints a Markdown table (so it pastes straight into the README)."""
 
     def fmt(x: Any) -> str:
         if isinstance(x, float):
@@ -59,13 +126,16 @@ def print_table(title: str, header: Sequence[str], rows: Sequence[Sequence[Any]]
     print()
 
 
-def write_json(path: str | Path, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` plus the machine description to ``path`` (atomically)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"machine": machine(), "unix_time": time.time(), **payload}
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, default=float))
-    os.replace(tmp, path)
+def write_result(path: str | Path, payload: dict[str, Any]) -> Path:
+    """Writes ``{"machine": machine_info(), "unix_time": ..., **payload}`` to ``path`` atomically.
+
+    Args:
+        path: the JSON file (parent folders are created).
+        payload: the benchmark's results (anything :func:`asap_jax.io.to_jsonable` converts).
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+    """
+    path = write_json_atomic(path, {"machine": machine_info(), "unix_time": time.time(), **payload})
     print(f"wrote {path}")
     return path

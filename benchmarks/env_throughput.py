@@ -12,17 +12,39 @@ Usage:
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
+import tyro
 
 import envs
-from benchmarks.common import print_table, time_call, write_json
+from benchmarks.common import print_table, time_jitted, write_result
 
 # 4 lanes, 400 m of spawn range at density 0.33: 51 vehicles per environment.
 SCENE = dict(lane_counts=(4,), spawn_range_m=400.0, traffic_density=0.33, max_vehicles=64)
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Options of the simulator throughput benchmark."""
+
+    num_envs: tuple[int, ...] = (1, 64, 1024, 4096)
+    """numbers of parallel environments, one measurement each"""
+    steps: int = 200
+    """scan length per measurement"""
+    peer_steps: int = 300
+    """highway-env steps timed"""
+    out: Path = Path("benchmarks/results/env_throughput.json")
+    """JSON result file"""
+
+    def __post_init__(self) -> None:
+        if not self.num_envs or min(self.num_envs) < 1:
+            raise ValueError(f"--num-envs needs values >= 1, got {self.num_envs}")
+        if self.steps < 1 or self.peer_steps < 1:
+            raise ValueError("--steps and --peer-steps must be >= 1")
 
 
 def make_rollout(env, params, num_envs: int, steps: int):
@@ -79,13 +101,13 @@ def highway_env_steps_per_s(steps: int) -> float | None:
     return done_steps / (time.perf_counter() - start)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--num-envs", type=int, nargs="+", default=[1, 64, 1024, 4096])
-    parser.add_argument("--steps", type=int, default=200, help="scan length per measurement")
-    parser.add_argument("--peer-steps", type=int, default=300, help="highway-env steps timed")
-    parser.add_argument("--out", default="benchmarks/results/env_throughput.json")
-    args = parser.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = tyro.cli(
+        Args,
+        args=argv,
+        prog="python -m benchmarks.env_throughput",
+        description=__doc__.split("\n")[0],
+    )
 
     env, params = envs.make("highway", **SCENE)
     _, state = env.reset(jax.random.PRNGKey(0), params)
@@ -94,8 +116,9 @@ def main() -> None:
     rows, results = [], []
     for n in args.num_envs:
         rollout = make_rollout(env, params, n, args.steps)
-        compile_s, best = time_call(lambda r=rollout: r(jax.random.PRNGKey(1)), repeats=3)
-        sps = n * args.steps / best
+        timing = time_jitted(rollout, jax.random.PRNGKey(1), repeats=3)
+        compile_s = timing.compile_s
+        sps = n * args.steps / timing.run_s_min
         ratio = sps / peer if peer else None
         rows.append([n, vehicles, f"{compile_s:.1f}", sps, f"{ratio:,.0f}x" if ratio else "n/a"])
         results.append(
@@ -108,7 +131,7 @@ def main() -> None:
         ["num_envs", "vehicles/env", "compile s", "sim steps/s", "vs highway-env"],
         rows,
     )
-    write_json(
+    write_result(
         args.out,
         dict(
             benchmark="env_throughput",

@@ -14,20 +14,42 @@ The script exits 1 when a target is missed.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import functools
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 
 import envs
-from benchmarks.common import print_table, write_json
+from benchmarks.common import print_table, write_result
 from envs.invariants import scene_violations
 
 OFF_ROAD_TOLERANCE_M = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Options of the simulator fuzz."""
+
+    num_envs: int = 1024
+    """parallel auto-resetting environments"""
+    steps: int = 1000
+    """steps per environment (rounded up to a multiple of --chunk)"""
+    chunk: int = 100
+    """steps per compiled program"""
+    seed: int = 0
+    """seed of the resets and the adversarial actions"""
+    out: Path = Path("benchmarks/results/fuzz_traffic.json")
+    """JSON result file"""
+
+    def __post_init__(self) -> None:
+        if self.num_envs < 1 or self.steps < 1 or self.chunk < 1:
+            raise ValueError("--num-envs, --steps and --chunk must be >= 1")
 
 
 def adversarial_actions(key: jax.Array, num_envs: int) -> jax.Array:
@@ -97,15 +119,12 @@ def zero_totals() -> dict[str, jax.Array]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--num-envs", type=int, default=1024)
-    parser.add_argument("--steps", type=int, default=1000, help="steps per environment")
-    parser.add_argument("--chunk", type=int, default=100, help="steps per compiled program")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="benchmarks/results/fuzz_traffic.json")
-    args = parser.parse_args(argv)
-    if args.num_envs < 1 or args.steps < 1 or args.chunk < 1:
-        parser.error("--num-envs, --steps and --chunk must be >= 1")
+    args = tyro.cli(
+        Args,
+        args=argv,
+        prog="python -m benchmarks.fuzz_traffic",
+        description=__doc__.split("\n")[0],
+    )
 
     env, params = envs.make("highway")
     env = envs.AutoResetWrapper(env)
@@ -147,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         ["wall clock (s, incl. compile)", round(seconds, 1)],
     ]
     print_table("Simulator fuzz (adversarial ego actions, auto-reset)", ["measure", "value"], rows)
-    write_json(
+    write_result(
         args.out,
         {
             "num_envs": args.num_envs,

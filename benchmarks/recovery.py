@@ -38,176 +38,64 @@ if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
         + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
     ).strip()
 
-import argparse
-import json
+import dataclasses
 import math
-import platform
 import time
+from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from scipy import optimize
 
 from asap_jax import skills
 from asap_jax.skills import reference
-from asap_jax.skills.recovery import REFERENCE_HIGH, REFERENCE_LOW
-
-HORIZON = 10
-DT = 0.1
-
-
-# --------------------------------------------------------------------------------------------
-# Data.
-
-
-def _lane_change_track(rng: np.random.Generator, num_steps: int) -> np.ndarray:
-    """One synthetic lane-change track (num_steps, 4) [x, y, heading, speed] in the world frame."""
-    t = np.arange(num_steps) * DT
-    base = rng.uniform(1.0, 9.5)
-    speed = base + rng.uniform(0.0, 2.0) * np.sin(rng.uniform(0.2, 1.2) * t + rng.uniform(0, 6))
-    speed = np.clip(speed, 0.0, 10.0)
-    s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * DT)])
-    offset = rng.choice([-1.0, 1.0]) * rng.uniform(2.5, 4.0)  # one lane, m
-    centre = rng.uniform(0.2, 0.8) * s[-1]
-    width = rng.uniform(2.0, 8.0)  # m of travel over which most of the change happens
-    lateral = offset / (1.0 + np.exp(-(s - centre) / width))
-    xy = np.stack([s, lateral], axis=1) + rng.normal(0.0, 0.02, (num_steps, 2))
-    heading0 = rng.uniform(-np.pi, np.pi)
-    rot = np.array([[np.cos(heading0), -np.sin(heading0)], [np.sin(heading0), np.cos(heading0)]])
-    xy = xy @ rot.T + rng.uniform(-200.0, 200.0, 2)
-    vel = np.gradient(xy, DT, axis=0)
-    heading = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))
-    return np.concatenate([xy, heading[:, None], np.linalg.norm(vel, axis=1)[:, None]], axis=1)
+from asap_jax.skills.reference import REFERENCE_CONFIG, REFERENCE_HIGH, REFERENCE_LOW
+from asap_jax.testing import numpy_reference
+from benchmarks.common import time_jitted, write_result
+from benchmarks.recovery_data import (
+    DT,
+    HORIZON,
+    generator_segments,
+    lane_change_segments,
+    to_reference_windows,
+    traffic_segments,
+)
 
 
-def lane_change_segments(rng: np.random.Generator, num: int) -> dict[str, np.ndarray]:
-    """``num`` ego-frame segments (num, T, 4) with v0, a0 from synthetic lane changes."""
-    per_track = 10
-    tracks = np.stack(
-        [_lane_change_track(rng, per_track * HORIZON + 1) for _ in range(-(-num // per_track))]
-    ).astype(np.float32)
-    cut = jax.vmap(lambda w: skills.segment_demonstration(w, HORIZON, DT))
-    segments, v0, a0, _ = cut(jnp.asarray(tracks))
-    return {
-        "segments": np.asarray(segments).reshape(-1, HORIZON, 4)[:num],
-        "v0": np.asarray(v0).reshape(-1)[:num],
-        "a0": np.asarray(a0).reshape(-1)[:num],
-    }
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Options of the skill recovery benchmark."""
 
+    num_segments: int = 10000
+    """segments solved by the JAX recovery (40% generator, 30% lane changes, 30% traffic)"""
+    slsqp_subset: int = 100
+    """random segments also solved by SciPy SLSQP, per semantics"""
+    repeats: int = 3
+    """timed repeats of each JAX call (the best counts)"""
+    traffic_episodes: int = 16
+    """highway episodes whose traffic tracks are cut into segments"""
+    skill_batches: tuple[int, ...] = (1024, 16384)
+    """batch sizes of the skill generation throughput rows"""
+    seed: int = 0
+    """seed of the data and the random starts"""
+    out: Path = Path("benchmarks/results/recovery.json")
+    """JSON result file"""
 
-def generator_segments(key: jax.Array, space: skills.SkillSpace, num: int) -> dict:
-    """``num`` exact skills from uniformly random θ, v0 ∈ [0, 10] m/s, a0 ∈ [−2, 2] m/s²."""
-    k_u, k_v, k_a = jax.random.split(key, 3)
-    action = jax.random.uniform(k_u, (num, 4), minval=-1.0, maxval=1.0)
-    theta = jax.vmap(lambda a: skills.to_physical(space, a))(action)
-    v0 = jax.random.uniform(k_v, (num,), minval=0.0, maxval=10.0)
-    a0 = jax.random.uniform(k_a, (num,), minval=-2.0, maxval=2.0)
-    traj = jax.jit(jax.vmap(lambda t, v, a: skills.generate(space, t, v, a)))(theta, v0, a0)
-    return {
-        "segments": np.asarray(traj[..., :4]),
-        "v0": np.asarray(v0),
-        "a0": np.asarray(a0),
-    }
-
-
-def traffic_segments(key: jax.Array, num: int, num_episodes: int) -> tuple[dict | None, str]:
-    """Segments of rule-driven traffic tracks from ``envs.make("highway")``, if available."""
-    try:
-        import envs
-
-        env, params = envs.make("highway")
-    except Exception as err:  # the environment is optional for this benchmark
-        return None, f"envs.make('highway') unavailable: {type(err).__name__}: {err}"
-
-    steps = 20 * HORIZON + 1
-
-    def rollout(episode_key):
-        reset_key, step_key = jax.random.split(episode_key)
-        _, state = env.reset(reset_key, params)
-
-        def body(state, k):
-            _, state, *_ = env.step(k, state, jnp.zeros(2), params)
-            t = state.traffic
-            return state, (jnp.stack([t.x, t.y, t.heading, t.speed], axis=-1), t.valid)
-
-        t0 = state.traffic
-        first = (jnp.stack([t0.x, t0.y, t0.heading, t0.speed], axis=-1), t0.valid)
-        _, (states, valid) = jax.lax.scan(body, state, jax.random.split(step_key, steps - 1))
-        states = jnp.concatenate([first[0][None], states])
-        valid = jnp.concatenate([first[1][None], valid])
-        return states, valid  # (steps, N, 4), (steps, N)
-
-    try:
-        states, valid = jax.jit(jax.vmap(rollout))(jax.random.split(key, num_episodes))
-    except Exception as err:
-        return None, f"highway rollout failed: {type(err).__name__}: {err}"
-    states = np.asarray(states).transpose(0, 2, 1, 3).reshape(-1, steps, 4)  # (E·N, steps, 4)
-    valid = np.asarray(valid).transpose(0, 2, 1).reshape(-1, steps)
-    cut = jax.vmap(lambda w: skills.segment_demonstration(w, HORIZON, DT))
-    segments, v0, a0, _ = cut(jnp.asarray(states, jnp.float32))
-    num_windows = (steps - 1) // HORIZON
-    idx = np.arange(num_windows)[:, None] * HORIZON + np.arange(HORIZON + 1)[None, :]
-    ok = valid[:, idx].all(axis=-1).reshape(-1)  # window valid from its start to its end
-    segments = np.asarray(segments).reshape(-1, HORIZON, 4)[ok]
-    v0, a0 = np.asarray(v0).reshape(-1)[ok], np.asarray(a0).reshape(-1)[ok]
-    moving = np.abs(segments[:, -1, :2]).sum(-1) > 0.0
-    segments, v0, a0 = segments[moving], v0[moving], a0[moving]
-    if len(segments) == 0:
-        return None, "highway rollout produced no valid traffic windows"
-    rng = np.random.default_rng(0)
-    pick = rng.choice(len(segments), size=min(num, len(segments)), replace=False)
-    note = f"{len(segments)} valid traffic windows from {num_episodes} episodes, used {len(pick)}"
-    return {"segments": segments[pick], "v0": v0[pick], "a0": a0[pick]}, note
-
-
-def to_reference_windows(segments: np.ndarray, v0: np.ndarray) -> np.ndarray:
-    """(M, T, 4) ego-frame [x, y, heading, speed] -> (M, T + 1, 4) [x, y, speed, yaw_deg]."""
-    start = np.stack([np.zeros_like(v0), np.zeros_like(v0), v0, np.zeros_like(v0)], axis=-1)[
-        :, None
-    ]
-    body = np.stack(
-        [segments[..., 0], segments[..., 1], segments[..., 3], np.degrees(segments[..., 2])],
-        axis=-1,
-    )
-    return np.concatenate([start, body], axis=1).astype(np.float32)
+    def __post_init__(self) -> None:
+        if self.num_segments < 10:
+            raise ValueError("--num-segments must be >= 10 so that every source gets segments")
+        if self.slsqp_subset < 1 or self.repeats < 1:
+            raise ValueError("--slsqp-subset and --repeats must be >= 1")
+        if self.traffic_episodes < 1 or not self.skill_batches or min(self.skill_batches) < 1:
+            raise ValueError("need --traffic-episodes >= 1 and --skill-batches values >= 1")
 
 
 # --------------------------------------------------------------------------------------------
 # SciPy SLSQP baselines.
-
-
-def numpy_reference_generate(lat_m, yaw_deg, v0, v1, horizon=HORIZON) -> np.ndarray:
-    """The original generator's eight steps in NumPy (300-sample path, as released)."""
-    v1 = np.clip(v1, v0 - 2 * horizon, v0 + 2 * horizon)
-    H = 30.0
-    s1 = np.tan(np.deg2rad(yaw_deg))
-    c3 = (s1 * H - 2 * lat_m) / H**3
-    c2 = (s1 - 3 * c3 * H**2) / (2 * H)
-    x = np.arange(300) / 10.0
-    y = c2 * x**2 + c3 * x**3
-    yaw = np.degrees(np.arctan(np.diff(y) / np.diff(x)))
-    yaw = np.append(yaw, yaw[-1])
-    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
-    T = 3.0
-    b3 = (2 * v0 - 2 * v1) / T**3
-    b2 = -1.5 * b3 * T
-    t = np.arange(horizon + 1) * 0.1
-    dist = v0 * t + b2 * t**3 / 3 + b3 * t**4 / 4
-    s = np.concatenate([[0.0], np.cumsum(np.clip(np.diff(dist), 0.0, 1.0))])
-    px, py, pyaw = np.interp(s, arc, x), np.interp(s, arc, y), np.interp(s, arc, yaw)
-    speed = np.hypot(np.diff(px), np.diff(py)) * 10.0
-    speed = np.append(speed, speed[-1])
-    return np.stack([px, py, speed, pyaw], axis=1)
-
-
-def _reference_l1(gen: np.ndarray, ref: np.ndarray) -> float:
-    d = gen - ref
-    return float(
-        np.linalg.norm(d[:, :2], axis=1).sum() + np.abs(d[:, 2]).sum() + np.abs(d[:, 3]).sum()
-    )
 
 
 def slsqp_reference(windows: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -219,7 +107,7 @@ def slsqp_reference(windows: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]
         v0 = float(np.clip(np.sqrt(ref[0, 2] ** 2 + ref[0, 3] ** 2), 0.1, 9.9))
 
         def cost(u, ref=ref, v0=v0):
-            return _reference_l1(numpy_reference_generate(u[0], u[1], v0, u[2]), ref)
+            return numpy_reference.l1_cost(numpy_reference.generate(u[0], u[1], v0, u[2]), ref)
 
         best = None
         for yaw0 in (15.0, -15.0):
@@ -298,19 +186,6 @@ def _shard_batch(*arrays: np.ndarray) -> tuple[int, list[jax.Array]]:
     return n, out
 
 
-def _timed(fn, *args, repeats: int) -> tuple[Any, float, float]:
-    """(result, first-call seconds incl. compile, best of ``repeats`` later calls)."""
-    start = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - start
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - start)
-    return out, first - best, best
-
-
 def _stats(values: np.ndarray) -> dict[str, float]:
     values = np.asarray(values, np.float64)
     return {
@@ -351,7 +226,8 @@ def skill_throughput(space: skills.SkillSpace, batches: list[int], repeats: int)
         action = jax.random.uniform(key, (batch, 4), minval=-1.0, maxval=1.0)
         theta = jax.vmap(lambda a: skills.to_physical(space, a))(action)
         v0 = 5.0 * (action[:, 0] + 1.0)
-        _, compile_s, run_s = _timed(paper_fn, theta, v0, action[:, 1], repeats=repeats)
+        timing = time_jitted(paper_fn, theta, v0, action[:, 1], repeats=repeats)
+        compile_s, run_s = timing.compile_s, timing.run_s_min
         rows.append(
             {
                 "semantics": "paper",
@@ -362,7 +238,8 @@ def skill_throughput(space: skills.SkillSpace, batches: list[int], repeats: int)
             }
         )
         lat, yaw, v1 = 5.0 * action[:, 0], 30.0 * action[:, 1], 5.0 * (action[:, 2] + 1.0)
-        _, compile_s, run_s = _timed(ref_fn, lat, yaw, v0, v1, repeats=repeats)
+        timing = time_jitted(ref_fn, lat, yaw, v0, v1, repeats=repeats)
+        compile_s, run_s = timing.compile_s, timing.run_s_min
         rows.append(
             {
                 "semantics": "reference",
@@ -379,15 +256,12 @@ def skill_throughput(space: skills.SkillSpace, batches: list[int], repeats: int)
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--num-segments", type=int, default=10000)
-    parser.add_argument("--slsqp-subset", type=int, default=100)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--traffic-episodes", type=int, default=16)
-    parser.add_argument("--skill-batches", type=int, nargs="+", default=[1024, 16384])
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="benchmarks/results/recovery.json")
-    args = parser.parse_args(argv)
+    args = tyro.cli(
+        Args,
+        args=argv,
+        prog="python -m benchmarks.recovery",
+        description=__doc__.split("\n\n")[0],
+    )
 
     space = skills.SkillSpace(horizon=HORIZON, dt=DT)
     config = skills.RecoveryConfig()
@@ -419,31 +293,52 @@ def main(argv: list[str] | None = None) -> dict:
     subset = np.sort(
         rng.choice(len(source), size=min(args.slsqp_subset, len(source)), replace=False)
     )
-    sub = {f: v[subset] for f, v in data.items()}
 
     results: dict[str, Any] = {
-        "machine": {
-            "platform": platform.platform(),
-            "cpu_count": os.cpu_count(),
-            "jax": jax.__version__,
-            "backend": jax.default_backend(),
-            "devices": len(jax.devices()),
-        },
         "num_segments": len(source),
         "sources": {k: len(parts[k]["segments"]) for k in names},
         "traffic_note": traffic_note,
         "slsqp_subset": len(subset),
         "config": {k: getattr(config, k) for k in config.__dataclass_fields__},
-        "reference_config": {
-            k: getattr(skills.recovery.REFERENCE_CONFIG, k) for k in config.__dataclass_fields__
-        },
+        "reference_config": {k: getattr(REFERENCE_CONFIG, k) for k in config.__dataclass_fields__},
     }
 
     # 2. Paper semantics: JAX on everything, SLSQP on the subset.
+    results["paper"] = bench_paper(
+        space, config, data, source, names, subset, rec_key, args.repeats
+    )
+
+    # 3. Reference semantics: windows [x, y, speed, yaw_deg]; generator part re-made with the
+    # reference generator so it lies on that manifold; v0 re-derived as in the original.
+    results["reference"] = bench_reference(
+        jax.random.fold_in(gen_key, 1), n_gen, data, source, names, rng, args, rec_key
+    )
+
+    # 4. Skill generation throughput.
+    results["skill_throughput"] = skill_throughput(space, list(args.skill_batches), args.repeats)
+
+    _print_tables(results)
+    write_result(args.out, results)
+    return results
+
+
+def bench_paper(
+    space: skills.SkillSpace,
+    config: skills.RecoveryConfig,
+    data: dict[str, np.ndarray],
+    source: np.ndarray,
+    names: list[str],
+    subset: np.ndarray,
+    key: jax.Array,
+    repeats: int,
+) -> dict[str, Any]:
+    """Paper semantics: the JAX recovery on every segment, SLSQP on ``subset``."""
+    sub = {f: v[subset] for f, v in data.items()}
     recover_batch = skills.make_recovery(space, config)
     _, sharded = _shard_batch(data["segments"], data["v0"], data["a0"])
-    out, compile_s, run_s = _timed(recover_batch, *sharded, rec_key, repeats=args.repeats)
-    jax_err = np.asarray(out.error)[: len(source)]
+    timing = time_jitted(recover_batch, *sharded, key, repeats=repeats)
+    compile_s, run_s = timing.compile_s, timing.run_s_min
+    jax_err = np.asarray(timing.result.error)[: len(source)]
     slsqp_theta, slsqp_s = slsqp_paper(space, config, sub)
     slsqp_err = _paper_position_error(space, slsqp_theta, sub)
     paper_res = {
@@ -466,12 +361,22 @@ def main(argv: list[str] | None = None) -> dict:
     paper_res["speed_ratio"] = (
         paper_res["jax"]["segments_per_s"] / paper_res["slsqp"]["segments_per_s"]
     )
-    results["paper"] = paper_res
+    return paper_res
 
-    # 3. Reference semantics: windows [x, y, speed, yaw_deg]; generator part re-made with the
-    # reference generator so it lies on that manifold; v0 re-derived as in the original.
-    k_ref = jax.random.fold_in(gen_key, 1)
-    kp = jax.random.uniform(k_ref, (n_gen, 4))
+
+def bench_reference(
+    gen_key: jax.Array,
+    n_gen: int,
+    data: dict[str, np.ndarray],
+    source: np.ndarray,
+    names: list[str],
+    rng: np.random.Generator,
+    args: Args,
+    key: jax.Array,
+) -> dict[str, Any]:
+    """Reference semantics: ``n_gen`` fresh reference skills plus the other sources' segments
+    as windows, the JAX recovery on all of them, SLSQP on a random ``args.slsqp_subset``."""
+    kp = jax.random.uniform(gen_key, (n_gen, 4))
     lo, hi = jnp.asarray(REFERENCE_LOW), jnp.asarray(REFERENCE_HIGH)
     p = lo + kp[:, :3] * (hi - lo)
     v0_ref = 0.1 + 9.8 * kp[:, 3]
@@ -484,10 +389,9 @@ def main(argv: list[str] | None = None) -> dict:
     ref_recover = skills.make_reference_recovery()
     _, (windows_sh,) = _shard_batch(windows)
     # v0=None: re-derived from each window as in the original.
-    (ref_params, _), compile_s, run_s = _timed(
-        ref_recover, windows_sh, None, rec_key, repeats=args.repeats
-    )
-    ref_params = np.asarray(ref_params)[: len(windows)]
+    timing = time_jitted(ref_recover, windows_sh, None, key, repeats=args.repeats)
+    compile_s, run_s = timing.compile_s, timing.run_s_min
+    ref_params = np.asarray(timing.result[0])[: len(windows)]
     ref_pos, ref_l1 = _reference_errors(ref_params, windows)
     sub_ref = np.sort(
         rng.choice(len(windows), size=min(args.slsqp_subset, len(windows)), replace=False)
@@ -513,17 +417,7 @@ def main(argv: list[str] | None = None) -> dict:
         },
     }
     ref_res["speed_ratio"] = ref_res["jax"]["segments_per_s"] / ref_res["slsqp"]["segments_per_s"]
-    results["reference"] = ref_res
-
-    # 4. Skill generation throughput.
-    results["skill_throughput"] = skill_throughput(space, args.skill_batches, args.repeats)
-
-    _print_tables(results)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(results, f, indent=2)
-    print(f"wrote {args.out}")
-    return results
+    return ref_res
 
 
 def _print_tables(results: dict) -> None:

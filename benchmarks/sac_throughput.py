@@ -19,22 +19,42 @@ Usage:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
+from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 
 from asap_jax.agents import networks
 from asap_jax.agents.sac import SACConfig, make_sac
+from asap_jax.io import machine_info
 from asap_jax.train import TrainConfig, make_train
 from asap_jax.types import Transition
-from benchmarks.common import machine, print_table, write_json
+from benchmarks.common import print_table, time_jitted, write_result
 
-RESULTS = "benchmarks/results/sac_throughput.json"
+RESULTS = Path("benchmarks/results/sac_throughput.json")
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Options of the SAC throughput benchmark."""
+
+    batch_size: int = 128
+    """transitions per gradient update"""
+    quick: bool = False
+    """skip the 200×200 cases"""
+    real_env: bool = True
+    """also measure collection on the real highway BEV env (--no-real-env skips it)"""
+    out: Path = RESULTS
+    """JSON result file"""
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {self.batch_size}")
 
 
 class SyntheticImageEnv:
@@ -70,14 +90,8 @@ def matmul_flops_per_s(n: int = 2048, repeats: int = 5) -> float:
     """Best float32 matmul rate (FLOP/s) of an n×n @ n×n product on the default device."""
     a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
     b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
-    f = jax.jit(jnp.dot)
-    f(a, b).block_until_ready()
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f(a, b).block_until_ready()
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best
+    timing = time_jitted(jax.jit(jnp.dot), a, b, repeats=repeats)
+    return 2 * n**3 / timing.run_s_min
 
 
 def _flops(compiled) -> float | None:
@@ -192,19 +206,19 @@ def _real_highway_env(size_px: int):
         return None
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--batch-size", type=int, default=128)
-    parser.add_argument("--quick", action="store_true", help="skip the 200×200 cases")
-    parser.add_argument("--no-real-env", action="store_true", help="skip the highway env row")
-    parser.add_argument("--out", default=RESULTS)
-    args = parser.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    args = tyro.cli(
+        Args,
+        args=argv,
+        prog="python -m benchmarks.sac_throughput",
+        description=__doc__.split("\n\n")[0],
+    )
 
     peak = matmul_flops_per_s()
     print(f"float32 matmul (2048³): {peak / 1e9:.1f} GFLOP/s on {jax.devices()[0]}")
     rows, results = [], []
     cases = [c for c in CASES if not (args.quick and c.obs_shape[0] == 200)]
-    real = None if args.no_real_env else _real_highway_env(64)
+    real = _real_highway_env(64) if args.real_env else None
     extra = []
     if real is not None:
         extra.append(("highway BEV 64×64×5 (real env)", real, "light"))
@@ -258,8 +272,8 @@ def main() -> None:
         "env steps/s",
         "replay B/transition",
     )
-    print_table(f"SAC throughput, batch {args.batch_size}, {machine()['cpu']}", header, rows)
-    write_json(args.out, {"matmul_flops_per_s": peak, "results": results})
+    print_table(f"SAC throughput, batch {args.batch_size}, {machine_info()['cpu']}", header, rows)
+    write_result(args.out, {"matmul_flops_per_s": peak, "results": results})
 
 
 def _row(r: dict[str, Any], peak: float) -> list[Any]:

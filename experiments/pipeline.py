@@ -611,7 +611,7 @@ def stage_recovery(ctx: Context, demos: demos_lib.Demonstrations) -> dict[str, n
                 errors.append(np.asarray(res.error)[:n])
             else:
                 windows = reference_windows(np.asarray(local[sl]))
-                params, _ = skills.reference.recover(
+                params, _ = skills.recover_reference(
                     padf(windows), padf(v0[sl]), key=k, config=cfg.recovery
                 )
                 params = np.asarray(params)[:n]

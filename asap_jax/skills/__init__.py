@@ -1,4 +1,10 @@
-"""Parameterized motion skills (paper and reference semantics) and skill parameter recovery."""
+"""Parameterized motion skills (paper and reference semantics) and skill parameter recovery.
+
+Modules: :mod:`~asap_jax.skills.paper` (the paper's generator), :mod:`~asap_jax.skills.recovery`
+(its inverse), :mod:`~asap_jax.skills.reference` (the released code's generator and its inverse),
+:mod:`~asap_jax.skills.solver` (the batched multistart least-squares both inverses share) and
+:mod:`~asap_jax.skills.numerics` (small shared array kernels).
+"""
 
 from asap_jax.skills import reference
 from asap_jax.skills.paper import (
@@ -12,16 +18,18 @@ from asap_jax.skills.paper import (
     to_world,
 )
 from asap_jax.skills.recovery import (
-    RecoveryConfig,
     RecoveryResult,
     make_recovery,
-    make_reference_recovery,
     recover,
     recover_one,
-    recover_reference,
-    reference_cost,
     segment_demonstration,
 )
+from asap_jax.skills.reference import (
+    make_reference_recovery,
+    recover_reference,
+    reference_cost,
+)
+from asap_jax.skills.solver import RecoveryConfig
 
 __all__ = [
     "RecoveryConfig",

@@ -28,11 +28,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
+from asap_jax.skills import numerics
 from envs import validation
 
 __all__ = [
@@ -50,16 +52,6 @@ __all__ = [
 # the tabulated arc length accurate to well below a micrometre with 16 intervals.
 _GL_NODES = np.array([0.5 - math.sqrt(0.15), 0.5, 0.5 + math.sqrt(0.15)])
 _GL_WEIGHTS = np.array([5.0 / 18.0, 8.0 / 18.0, 5.0 / 18.0])
-
-
-def _cumsum(values: jax.Array) -> jax.Array:
-    """Cumulative sum of a short vector as a product with a constant triangular matrix.
-
-    For the few dozen entries used here this is one small fused multiply-and-reduce, which XLA
-    compiles and runs faster (especially under vmap and inside Jacobians) than a generic scan.
-    """
-    n = values.shape[-1]
-    return jnp.sum(values[:, None] * jnp.asarray(np.triu(np.ones((n, n))), values.dtype), axis=0)
 
 
 def _check_range(name: str, value: tuple[float, float], unit: str) -> tuple[float, float]:
@@ -185,6 +177,9 @@ def to_physical(space: SkillSpace, action: ArrayLike) -> jax.Array:
         (4,) θ = (y_e [m], φ_e [rad], v_e [m/s], a_e [m/s²]), affine in the clipped action.
     """
     action = jnp.asarray(action)
+    chex.assert_shape(
+        action, (4,), custom_message="action must be (4,) for one skill; vmap batches"
+    )
     action = jnp.clip(jnp.where(jnp.isfinite(action), action, 0.0), -1.0, 1.0)
     low, high = jnp.asarray(space.low, action.dtype), jnp.asarray(space.high, action.dtype)
     return low + 0.5 * (action + 1.0) * (high - low)
@@ -193,6 +188,7 @@ def to_physical(space: SkillSpace, action: ArrayLike) -> jax.Array:
 def to_unit(space: SkillSpace, theta: ArrayLike) -> jax.Array:
     """Inverse of :func:`to_physical`: (4,) θ in SI units to a (4,) action in [-1, 1]."""
     theta = jnp.asarray(theta)
+    chex.assert_shape(theta, (4,), custom_message="theta must be (4,) for one skill; vmap batches")
     low, high = jnp.asarray(space.low, theta.dtype), jnp.asarray(space.high, theta.dtype)
     return jnp.clip(2.0 * (theta - low) / (high - low) - 1.0, -1.0, 1.0)
 
@@ -217,6 +213,9 @@ def speed_profile(
         speed (T,) m/s clamped to [0, v_max]; accel (T,) m/s², zero where the clamp holds the
         speed; distance (T,) m, the integral of the clamped speed from 0 to t_k.
     """
+    chex.assert_rank(
+        [v0, a0, v_e, a_e], 0, custom_message="speed_profile is for one skill; vmap batches"
+    )
     duration = space.duration_s
     v0 = jnp.clip(v0, 0.0, space.max_speed_mps)
     dv = v_e - v0 - a0 * duration
@@ -238,7 +237,7 @@ def speed_profile(
     t_grid = jnp.arange(2 * panels + 1, dtype=jnp.result_type(v0, float)) * (0.5 * h)
     v_grid = clamped(t_grid)
     panel = (h / 6.0) * (v_grid[0:-1:2] + 4.0 * v_grid[1::2] + v_grid[2::2])
-    distance = _cumsum(panel)[space.num_speed_substeps - 1 :: space.num_speed_substeps]
+    distance = numerics.cumsum(panel)[space.num_speed_substeps - 1 :: space.num_speed_substeps]
 
     t_steps = jnp.arange(1, space.horizon + 1, dtype=t_grid.dtype) * space.dt
     raw_speed = velocity(t_steps)
@@ -262,6 +261,9 @@ def path_coefficients(y_e: ArrayLike, tan_phi_e: ArrayLike, x_e: ArrayLike) -> j
     Returns:
         (2,) array [c2 in 1/m, c3 in 1/m²].
     """
+    chex.assert_rank(
+        [y_e, tan_phi_e, x_e], 0, custom_message="path_coefficients is for one path; vmap batches"
+    )
     c2 = (3.0 * y_e - tan_phi_e * x_e) / x_e**2
     c3 = (tan_phi_e * x_e - 2.0 * y_e) / x_e**3
     return jnp.stack([c2, c3])
@@ -285,10 +287,14 @@ def generate(space: SkillSpace, theta: ArrayLike, v0: ArrayLike, a0: ArrayLike) 
         speed (m/s), accel (m/s²)], in the ego frame of the start pose (x forward, y left).
     """
     theta = jnp.asarray(theta)
+    chex.assert_shape(
+        theta, (4,), custom_message="theta must be (4,) (y_e, φ_e, v_e, a_e); vmap for batches"
+    )
     dtype = jnp.result_type(theta, float)
     theta = jnp.clip(theta.astype(dtype), space.low.astype(dtype), space.high.astype(dtype))
     v0 = jnp.asarray(v0, dtype)
     a0 = jnp.asarray(a0, dtype)
+    chex.assert_rank([v0, a0], 0, custom_message="v0 and a0 are () for one skill; vmap batches")
     y_e, phi_e, v_e, a_e = theta[0], theta[1], theta[2], theta[3]
 
     # 1. speed profile and travelled distance.
@@ -306,7 +312,7 @@ def generate(space: SkillSpace, theta: ArrayLike, v0: ArrayLike, a0: ArrayLike) 
     gl_x = x_nodes[:-1, None] + step * jnp.asarray(_GL_NODES, dtype)[None, :]
     gl_f = jnp.sqrt(1.0 + _path_slope(c2, c3, gl_x) ** 2)
     seg_len = step * jnp.sum(gl_f * jnp.asarray(_GL_WEIGHTS, dtype), axis=-1)
-    arc = jnp.concatenate([jnp.zeros((1,), dtype), _cumsum(seg_len)])  # (n + 1,) m
+    arc = jnp.concatenate([jnp.zeros((1,), dtype), numerics.cumsum(seg_len)])  # (n + 1,) m
 
     # 4. invert the arc length: pick the interval, interpolate, then one Newton step on the
     # exact arc length inside the interval (quadratic convergence: ~2e-5 m with 16 intervals).
@@ -340,6 +346,15 @@ def _rotation(angle: jax.Array) -> jax.Array:
     return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
 
 
+def _check_frame_args(
+    name: str, states: jax.Array, origin_xy: jax.Array, origin_heading: jax.Array
+) -> None:
+    chex.assert_rank(states, 2, custom_message=f"{name} takes (T, C) states; vmap batches")
+    chex.assert_type(states, float, custom_message=f"{name} needs floating-point states")
+    chex.assert_shape(origin_xy, (2,), custom_message=f"{name}: origin_xy must be (2,)")
+    chex.assert_rank(origin_heading, 0, custom_message=f"{name}: origin_heading must be ()")
+
+
 def to_world(ego_traj: ArrayLike, origin_xy: ArrayLike, origin_heading: ArrayLike) -> jax.Array:
     """Maps ego-frame states to the world frame.
 
@@ -353,8 +368,10 @@ def to_world(ego_traj: ArrayLike, origin_xy: ArrayLike, origin_heading: ArrayLik
         origin_heading; remaining columns (speed, accel) unchanged.
     """
     ego_traj = jnp.asarray(ego_traj)
+    origin_xy = jnp.asarray(origin_xy, ego_traj.dtype)
     origin_heading = jnp.asarray(origin_heading, ego_traj.dtype)
-    xy = ego_traj[:, :2] @ _rotation(origin_heading).T + jnp.asarray(origin_xy, ego_traj.dtype)
+    _check_frame_args("to_world", ego_traj, origin_xy, origin_heading)
+    xy = ego_traj[:, :2] @ _rotation(origin_heading).T + origin_xy
     out = ego_traj.at[:, :2].set(xy)
     if ego_traj.shape[-1] > 2:
         out = out.at[:, 2].add(origin_heading)
@@ -368,8 +385,10 @@ def to_ego(world_states: ArrayLike, origin_xy: ArrayLike, origin_heading: ArrayL
     frame as long as it turns by less than π.
     """
     world_states = jnp.asarray(world_states)
+    origin_xy = jnp.asarray(origin_xy, world_states.dtype)
     origin_heading = jnp.asarray(origin_heading, world_states.dtype)
-    rel = world_states[:, :2] - jnp.asarray(origin_xy, world_states.dtype)
+    _check_frame_args("to_ego", world_states, origin_xy, origin_heading)
+    rel = world_states[:, :2] - origin_xy
     out = world_states.at[:, :2].set(rel @ _rotation(origin_heading))
     if world_states.shape[-1] > 2:
         rel_heading = world_states[:, 2] - origin_heading

@@ -7,29 +7,45 @@ the ``dynamic_constraint`` clip of v1 to v0 ± 2·horizon (the original passes t
 where seconds were meant). Output: ``(horizon + 1, 4)`` points, columns [x, y, speed, yaw_deg],
 the first point being the start at the origin.
 
-Recovery for this format (the original's SLSQP problem, solved batched) is
-:func:`asap_jax.skills.reference.recover`, defined in :mod:`asap_jax.skills.recovery`.
+The inverse sits beside the generator: :func:`recover_reference` solves the original's SLSQP
+problem, min Σ‖Δp‖₂ + Σ|Δv| + Σ|Δyaw_deg| over (lat1, yaw1, v1) within the original bounds, for a
+batch of windows in one jitted program (:mod:`asap_jax.skills.solver`). Plain LM on the
+Charbonnier-smoothed residuals stalls on this non-smooth cost (mean L1 cost 1.6 on exact round
+trips); iteratively reweighted LM, with weights 1/sqrt(g² + ε²) per cost term g, converges
+(mean L1 cost 0.002, median 3e-5). The true L1 cost is what is reported.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+from collections.abc import Callable
+
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
+
+from asap_jax.skills import numerics, solver
 
 __all__ = [
     "LAT_RANGE_M",
     "MAX_STEP_DISTANCE_M",
     "PATH_LENGTH_M",
     "PATH_STEP_M",
+    "REFERENCE_CONFIG",
+    "REFERENCE_HIGH",
+    "REFERENCE_LOW",
     "SPEED_HORIZON_S",
     "STEP_S",
     "YAW_RANGE_DEG",
     "action_to_params",
     "generate",
+    "make_reference_recovery",
     "params_to_action",
-    "recover",
+    "recover_reference",
+    "reference_cost",
 ]
 
 PATH_LENGTH_M = 30.0  # lon1, the fixed longitudinal end of the path
@@ -41,6 +57,15 @@ LAT_RANGE_M = 5.0  # --lat_range 5
 YAW_RANGE_DEG = 30.0
 SPEED_RANGE_MPS = (0.0, 10.0)
 MAX_ACCEL_MPS2 = 2.0  # dynamic_constraint max_acc, multiplied by the horizon in steps
+
+# Bounds of the original's SLSQP (shrunk by 0.1 so arctanh of the normalised action is finite).
+REFERENCE_LOW = np.array([-4.9, -29.9, 0.1])  # lat_m, yaw_deg, v1 (m/s)
+REFERENCE_HIGH = np.array([4.9, 29.9, 9.9])
+
+# Defaults of the reference-semantics recovery: its lat/yaw are only weakly identifiable from
+# the executed third of the 30-m path, so it gets a fresh Jacobian every LM iteration (two LM
+# iterations per Jacobian raised the mean round-trip L1 cost from 0.002 to 0.006).
+REFERENCE_CONFIG = solver.RecoveryConfig(lm_steps=8, lm_jacobian_every=1)
 
 
 def _num_path_points(horizon: int) -> int:
@@ -65,12 +90,6 @@ def _interp(x: jax.Array, xp: jax.Array, fp: jax.Array) -> jax.Array:
     return f_lo + w * (f_hi - f_lo)
 
 
-def _cumsum(values: jax.Array) -> jax.Array:
-    # A constant triangular product: cheaper than a scan for these short vectors.
-    n = values.shape[-1]
-    return jnp.sum(values[:, None] * jnp.asarray(np.triu(np.ones((n, n))), values.dtype), axis=0)
-
-
 def generate(
     lat_m: ArrayLike, yaw_deg: ArrayLike, v0: ArrayLike, v1: ArrayLike, horizon: int = 10
 ) -> jax.Array:
@@ -91,6 +110,11 @@ def generate(
         raise ValueError(f"horizon must be >= 1 step, got {horizon}.")
     dtype = jnp.result_type(lat_m, yaw_deg, v0, v1, float)
     lat_m, yaw_deg, v0, v1 = (jnp.asarray(a, dtype) for a in (lat_m, yaw_deg, v0, v1))
+    chex.assert_rank(
+        [lat_m, yaw_deg, v0, v1],
+        0,
+        custom_message="generate takes () lat_m, yaw_deg, v0 and v1 for one skill; vmap batches",
+    )
 
     # 1. dynamic_constraint, with the horizon in steps standing for seconds.
     bound = MAX_ACCEL_MPS2 * horizon
@@ -111,7 +135,7 @@ def generate(
     yaw = jnp.concatenate([yaw, yaw[-1:]])
 
     # 4. cumulative polyline arc length.
-    arc = jnp.concatenate([jnp.zeros((1,), dtype), _cumsum(jnp.hypot(dx, dy))])
+    arc = jnp.concatenate([jnp.zeros((1,), dtype), numerics.cumsum(jnp.hypot(dx, dy))])
 
     # 5. speed cubic over 3 s with zero end accelerations, distance at the executed steps.
     T = SPEED_HORIZON_S
@@ -122,7 +146,7 @@ def generate(
 
     # 6. per-step increments clipped to [0, 1 m], re-accumulated from 0.
     inc = jnp.clip(jnp.diff(dist), 0.0, MAX_STEP_DISTANCE_M)
-    s = jnp.concatenate([jnp.zeros((1,), dtype), _cumsum(inc)])
+    s = jnp.concatenate([jnp.zeros((1,), dtype), numerics.cumsum(inc)])
 
     # 7. linear interpolation in arc length (np.interp semantics).
     px = _interp(s, arc, x)
@@ -132,9 +156,8 @@ def generate(
     # 8. speed = forward-difference displacement / 0.1 s, last value repeated.
     ddx, ddy = jnp.diff(px), jnp.diff(py)
     sq = ddx**2 + ddy**2
-    # Double-where keeps the gradient finite when the vehicle stands still (‖Δp‖ = 0).
-    safe = jnp.where(sq > 0.0, sq, 1.0)
-    step_len = jnp.where(sq > 0.0, jnp.sqrt(safe), 0.0)
+    # safe_sqrt keeps the gradient finite when the vehicle stands still (‖Δp‖ = 0).
+    step_len = numerics.safe_sqrt(sq)
     speed = step_len / STEP_S
     speed = jnp.concatenate([speed, speed[-1:]])
     return jnp.stack([px, py, speed, pyaw], axis=-1)
@@ -150,6 +173,7 @@ def action_to_params(action: ArrayLike) -> jax.Array:
         (3,) [lat_m = clip(5·a0, ±5), yaw_deg = clip(30·a1, ±30), v1 = clip(5·(a2 + 1), 0, 10)].
     """
     a = jnp.asarray(action)
+    chex.assert_shape(a, (3,), custom_message="action must be (3,) for one skill; vmap batches")
     return jnp.stack(
         [
             jnp.clip(a[0] * LAT_RANGE_M, -LAT_RANGE_M, LAT_RANGE_M),
@@ -162,34 +186,179 @@ def action_to_params(action: ArrayLike) -> jax.Array:
 def params_to_action(params: ArrayLike) -> jax.Array:
     """``transform_planning_param_to_latentvar``: (3,) [lat_m, yaw_deg, v1] to (3,) action."""
     p = jnp.asarray(params)
+    chex.assert_shape(
+        p, (3,), custom_message="params must be (3,) [lat_m, yaw_deg, v1]; vmap batches"
+    )
     return jnp.stack([p[0] / LAT_RANGE_M, p[1] / YAW_RANGE_DEG, p[2] / 5.0 - 1.0])
 
 
-def recover(
+def reference_cost(generated: ArrayLike, window: ArrayLike) -> jax.Array:
+    """The original's L1 cost for one window: Σ‖Δp‖₂ + Σ|Δv| + Σ|Δyaw_deg| over all points.
+
+    Args:
+        generated: (K, 4) [x, y, speed, yaw_deg] from :func:`generate`.
+        window: (K, 4) the demonstrated window in the same format.
+
+    Returns:
+        () cost (m + m/s + deg, summed as in the original).
+    """
+    generated, window = jnp.asarray(generated), jnp.asarray(window)
+    chex.assert_shape(
+        [generated, window], (None, 4), custom_message="reference_cost takes (K, 4) windows"
+    )
+    chex.assert_equal_shape([generated, window])
+    diff = generated - window
+    return (
+        jnp.sum(jnp.linalg.norm(diff[:, :2], axis=-1))
+        + jnp.sum(jnp.abs(diff[:, 2]))
+        + jnp.sum(jnp.abs(diff[:, 3]))
+    )
+
+
+def _original_v0(window: jax.Array) -> jax.Array:
+    # The original mixes speed (m/s) and yaw (deg) of point 0 here; reproduced on purpose.
+    return jnp.clip(jnp.sqrt(window[0, 2] ** 2 + window[0, 3] ** 2), 0.1, 9.9)
+
+
+def _analytic_start(window: jax.Array, v0: jax.Array) -> jax.Array:
+    dtype = window.dtype
+    horizon = window.shape[0] - 1
+    t = jnp.arange(1, horizon + 1, dtype=dtype) * STEP_S
+    T = SPEED_HORIZON_S
+    # With b3 = 2(v0 − v1)/T³ and b2 = −1.5·b3·T: S(t) − v0·t = (v0 − v1)·g(t), linear in v1.
+    g = (2.0 / T**3) * (t**4 / 4.0 - 0.5 * T * t**3)
+    dist = numerics.chord_distance(window[1:, :2])
+    dv = jnp.sum((dist - v0 * t) * g) / jnp.maximum(jnp.sum(g * g), 1e-12)
+    v1 = v0 - dv
+    x, y = window[1:, 0], window[1:, 1]
+    H = PATH_LENGTH_M
+    # Fit in x/H so the 2×2 normal equations stay well conditioned.
+    c = solver.lstsq2(jnp.stack([(x / H) ** 2, (x / H) ** 3], axis=-1), y, 1e-6)
+    lat = c[0] + c[1]
+    yaw = jnp.rad2deg(jnp.arctan((2.0 * c[0] + 3.0 * c[1]) / H))
+    params = jnp.stack([lat, yaw, v1])
+    params = jnp.where(jnp.isfinite(params), params, 0.0)
+    return _to_unit(params)
+
+
+def _to_unit(params: jax.Array) -> jax.Array:
+    low = jnp.asarray(REFERENCE_LOW, params.dtype)
+    high = jnp.asarray(REFERENCE_HIGH, params.dtype)
+    return jnp.clip(2.0 * (params - low) / (high - low) - 1.0, -1.0, 1.0)
+
+
+def _from_unit(u: jax.Array) -> jax.Array:
+    low = jnp.asarray(REFERENCE_LOW, u.dtype)
+    high = jnp.asarray(REFERENCE_HIGH, u.dtype)
+    return low + 0.5 * (u + 1.0) * (high - low)
+
+
+def _recover_one(
+    config: solver.RecoveryConfig, window: jax.Array, v0: jax.Array, key: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    horizon = window.shape[0] - 1
+    eps2 = config.l1_smoothing**2
+
+    def residual(u: jax.Array) -> jax.Array:
+        p = _from_unit(u)
+        gen = generate(p[0], p[1], v0, p[2], horizon)
+        return (gen - window).reshape(-1)  # (K·4,) [dx, dy, dv, dyaw_deg] per point
+
+    def group_sq(e: jax.Array) -> jax.Array:
+        # The position error enters as one Euclidean norm per point, speed and yaw as |·|.
+        d = e.reshape(-1, 4) ** 2
+        pos = d[:, 0] + d[:, 1]
+        return jnp.stack([pos, pos, d[:, 2], d[:, 3]], axis=-1).reshape(-1)
+
+    def weights(e: jax.Array) -> jax.Array:
+        return 1.0 / jnp.sqrt(group_sq(e) + eps2)
+
+    def smoothed_l1(e: jax.Array) -> jax.Array:
+        d = e.reshape(-1, 4) ** 2
+        return jnp.sum(jnp.sqrt(d[:, 0] + d[:, 1] + eps2) + jnp.sqrt(d[:, 2:] + eps2).sum(-1))
+
+    objective = solver.Objective(residual=residual, weights=weights, loss=smoothed_l1)
+    starts = solver.grid_and_random(key, config, 3).astype(window.dtype)
+    # The original's two SLSQP starts (0 m, ±15°, 5 m/s) are always among the candidates.
+    original = _to_unit(jnp.asarray([[0.0, 15.0, 5.0], [0.0, -15.0, 5.0]], window.dtype))
+    starts = jnp.concatenate([original, starts])
+    if config.analytic_start:
+        starts = jnp.concatenate([_analytic_start(window, v0)[None], starts])
+    cfg = dataclasses.replace(config, num_refine=min(config.num_refine, starts.shape[0]))
+    u, _ = solver.multistart_minimise(objective, starts, cfg)
+    params = _from_unit(u)
+    cost = reference_cost(generate(params[0], params[1], v0, params[2], horizon), window)
+    # As in the original, dynamic_constraint is applied to the returned solution.
+    bound = MAX_ACCEL_MPS2 * horizon
+    params = params.at[2].set(jnp.clip(params[2], v0 - bound, v0 + bound))
+    return params, cost
+
+
+def make_reference_recovery(
+    config: solver.RecoveryConfig | None = None,
+) -> Callable[[ArrayLike, ArrayLike | None, jax.Array], tuple[jax.Array, jax.Array]]:
+    """Returns ``recover_batch(windows, v0, key) -> (params, cost)``, jitted once per shape.
+
+    ``windows`` is (N, horizon + 1, 4); ``v0=None`` re-derives the start speeds from the windows
+    as the original does, in a separate small program, so both forms share one compiled solver.
+    ``config=None`` means :data:`REFERENCE_CONFIG`. Memoised per config.
+    """
+    return _make_reference_recovery(REFERENCE_CONFIG if config is None else config)
+
+
+@functools.lru_cache(maxsize=32)
+def _make_reference_recovery(config: solver.RecoveryConfig):
+
+    @jax.jit
+    def solve(windows, v0, key):
+        keys = jax.random.split(key, windows.shape[0])
+        return jax.vmap(functools.partial(_recover_one, config))(windows, v0, keys)
+
+    def recover_batch(windows, v0, key):
+        windows = jnp.asarray(windows)
+        if windows.ndim != 3 or windows.shape[-1] != 4 or windows.shape[1] < 2:
+            raise ValueError(f"windows must have shape (N, horizon + 1, 4), got {windows.shape}.")
+        windows = windows.astype(jnp.result_type(windows, float))
+        if v0 is None:
+            v0 = _derived_v0(windows)
+        v0 = jnp.asarray(v0, windows.dtype)
+        chex.assert_rank(v0, {0, 1}, custom_message="v0 must be (N,) like windows, or ()")
+        v0 = jnp.broadcast_to(v0, windows.shape[:1])
+        return solve(windows, v0, key)
+
+    recover_batch.solve = solve
+    return recover_batch
+
+
+@jax.jit
+def _derived_v0(windows: jax.Array) -> jax.Array:
+    return jax.vmap(_original_v0)(windows)
+
+
+def recover_reference(
     windows: ArrayLike,
     v0: ArrayLike | None = None,
     *,
     key: jax.Array | None = None,
-    config=None,
+    config: solver.RecoveryConfig | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """Batched, multi-start recovery of (lat_m, yaw_deg, v1) from reference windows.
+    """Recovers reference-semantics parameters (the original's SLSQP problem, batched).
 
-    Minimises the original L1 cost Σ‖Δp‖₂ + Σ|Δv| + Σ|Δyaw_deg| over the ``horizon + 1``
-    points within lat ∈ [−4.9, 4.9] m, yaw ∈ [−29.9, 29.9]°, v1 ∈ [0.1, 9.9] m/s. The solver
-    lives in :func:`asap_jax.skills.recovery.recover_reference`, which this forwards to.
+    Minimises the original L1 cost (:func:`reference_cost`) within the original bounds
+    lat ∈ [−4.9, 4.9] m, yaw ∈ [−29.9, 29.9]°, v1 ∈ [0.1, 9.9] m/s, from the original's two
+    starts plus the starts of ``config``.
 
     Args:
-        windows: (N, horizon + 1, 4) windows [x, y, speed, yaw_deg].
+        windows: (N, K, 4) windows [x, y, speed, yaw_deg], K = horizon + 1 (start included).
         v0: (N,) start speeds in m/s, or None to re-derive them as the original does,
             clip(sqrt(w[0, 2]² + w[0, 3]²), 0.1, 9.9).
         key: PRNG key for the random starts (default: key 0).
-        config: a :class:`asap_jax.skills.recovery.RecoveryConfig` (None: the reference
-            defaults, ``asap_jax.skills.recovery.REFERENCE_CONFIG``).
+        config: recovery settings (None: :data:`REFERENCE_CONFIG`).
 
     Returns:
-        params (N, 3) [lat_m, yaw_deg, v1 (m/s)]; cost (N,) the true L1 cost.
+        params (N, 3) [lat_m, yaw_deg, v1 (m/s)], with v1 clipped by ``dynamic_constraint`` as
+        the original does; cost (N,) the true (unsmoothed) L1 cost.
     """
-    # Imported here because the recovery module builds on this one.
-    from asap_jax.skills import recovery
-
-    return recovery.recover_reference(windows, v0, key=key, config=config)
+    if key is None:
+        key = jax.random.key(0)
+    return make_reference_recovery(config)(windows, v0, key)

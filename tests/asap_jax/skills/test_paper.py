@@ -186,3 +186,19 @@ def test_world_and_ego_frames_are_inverse():
     # A pure rotation by +90° maps the ego x axis to world +y.
     quarter = skills.to_world(jnp.array([[1.0, 0.0, 0.0, 3.0, 0.0]]), jnp.zeros(2), math.pi / 2)
     np.testing.assert_allclose(quarter[0, :4], [0.0, 1.0, math.pi / 2, 3.0], atol=1e-6)
+
+
+def test_batched_inputs_are_rejected_with_a_hint_to_vmap():
+    with pytest.raises(AssertionError, match="vmap"):
+        skills.generate(SPACE, jnp.zeros((2, 4)), 5.0, 0.0)
+    with pytest.raises(AssertionError, match="vmap"):
+        skills.generate(SPACE, jnp.zeros(4), jnp.zeros(2), 0.0)
+    with pytest.raises(AssertionError, match="vmap"):
+        skills.to_physical(SPACE, jnp.zeros((3, 4)))
+
+
+def test_frame_maps_reject_integer_states_and_bad_origins():
+    with pytest.raises(AssertionError, match="floating-point"):
+        skills.to_world(jnp.zeros((3, 5), jnp.int32), jnp.zeros(2), 0.0)
+    with pytest.raises(AssertionError, match="origin_xy"):
+        skills.to_ego(jnp.zeros((3, 5)), jnp.zeros(3), 0.0)

@@ -10,7 +10,7 @@ import pytest
 
 from asap_jax import skills
 from asap_jax.skills import reference
-from asap_jax.skills.recovery import REFERENCE_HIGH, REFERENCE_LOW
+from asap_jax.skills.reference import REFERENCE_HIGH, REFERENCE_LOW
 
 SPACE = skills.SkillSpace()
 CONFIG = skills.RecoveryConfig()
@@ -182,7 +182,7 @@ def reference_case():
 
 def test_reference_recovery_round_trip_reaches_near_zero_cost(reference_case):
     params, v0, windows = reference_case
-    found, cost = reference.recover(windows, v0)
+    found, cost = skills.recover_reference(windows, v0)
     chex.assert_shape(found, (32, 3))
     chex.assert_shape(cost, (32,))
     assert np.median(np.asarray(cost)) < 1e-2
@@ -194,7 +194,7 @@ def test_reference_recovery_round_trip_reaches_near_zero_cost(reference_case):
 
 def test_reference_recovery_reports_the_true_l1_cost_with_derived_v0(reference_case):
     _, _, windows = reference_case
-    found, cost = reference.recover(windows)
+    found, cost = skills.recover_reference(windows)
     v0 = np.clip(np.hypot(windows[:, 0, 2], windows[:, 0, 3]), 0.1, 9.9).astype(np.float32)
     regen = jax.jit(jax.vmap(reference.generate))(found[:, 0], found[:, 1], v0, found[:, 2])
     expected = jax.jit(jax.vmap(skills.reference_cost))(regen, windows)
@@ -225,4 +225,16 @@ def test_segments_of_the_wrong_shape_are_rejected():
     with pytest.raises(ValueError, match="horizon"):
         skills.recover(SPACE, np.zeros((2, 7, 4)), np.zeros(2), np.zeros(2), key=jax.random.key(0))
     with pytest.raises(ValueError, match="windows"):
-        reference.recover(np.zeros((2, 11, 3)))
+        skills.recover_reference(np.zeros((2, 11, 3)))
+
+
+def test_start_states_that_do_not_match_the_batch_are_rejected_before_tracing_the_solver():
+    segments = np.zeros((BATCH, SPACE.horizon, 4), np.float32)
+    with pytest.raises(AssertionError, match=r"\(B,\)"):
+        skills.make_recovery(SPACE, CONFIG)(
+            segments, np.zeros(3), np.zeros(BATCH), jax.random.key(0)
+        )
+    with pytest.raises(AssertionError, match=r"\(B,\)"):
+        skills.recover(
+            SPACE, segments, np.zeros((BATCH, 1)), np.zeros(BATCH), key=jax.random.key(0)
+        )

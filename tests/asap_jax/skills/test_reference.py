@@ -9,43 +9,12 @@ import numpy as np
 import pytest
 
 from asap_jax.skills import reference
+from asap_jax.testing import numpy_reference
 
 
 @functools.cache
 def _batched(horizon: int):
     return jax.jit(jax.vmap(functools.partial(reference.generate, horizon=horizon)))
-
-
-def _numpy_motion_skill(lat_m, yaw_deg, v0, v1, horizon):
-    """A line-by-line NumPy transcription of the eight steps of the original generator."""
-    # 1. dynamic_constraint with the horizon in steps.
-    v1 = np.clip(v1, v0 - 2 * horizon, v0 + 2 * horizon)
-    # 2. path cubic on H = 30 m.
-    H = 30.0
-    s1 = np.tan(np.deg2rad(yaw_deg))
-    c3 = (s1 * H - 2 * lat_m) / H**3
-    c2 = (s1 - 3 * c3 * H**2) / (2 * H)
-    # 3. 300 samples every 0.1 m, yaw from forward differences, last repeated.
-    x = np.arange(300) / 10.0
-    y = c2 * x**2 + c3 * x**3
-    yaw = np.degrees(np.arctan(np.diff(y) / np.diff(x)))
-    yaw = np.append(yaw, yaw[-1])
-    # 4. cumulative arc length.
-    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
-    # 5. 3-s speed cubic, distance at the executed steps.
-    T = 3.0
-    b3 = (2 * v0 - 2 * v1) / T**3
-    b2 = -1.5 * b3 * T
-    t = np.arange(horizon + 1) * 0.1
-    dist = v0 * t + b2 * t**3 / 3 + b3 * t**4 / 4
-    # 6. clip each increment to [0, 1 m] and re-accumulate.
-    s = np.concatenate([[0.0], np.cumsum(np.clip(np.diff(dist), 0.0, 1.0))])
-    # 7. interpolate along the arc length.
-    px, py, pyaw = np.interp(s, arc, x), np.interp(s, arc, y), np.interp(s, arc, yaw)
-    # 8. speed from the forward displacement, last repeated; columns [x, y, speed, yaw_deg].
-    speed = np.hypot(np.diff(px), np.diff(py)) * 10.0
-    speed = np.append(speed, speed[-1])
-    return np.stack([px, py, speed, pyaw], axis=1)
 
 
 @pytest.mark.parametrize(
@@ -90,7 +59,7 @@ def test_generator_matches_a_numpy_transcription_on_random_cases(horizon):
     with jax.enable_x64(True):
         ours = np.asarray(_batched(horizon)(lat, yaw, v0, v1))
     expected = np.stack(
-        [_numpy_motion_skill(*c, horizon) for c in zip(lat, yaw, v0, v1, strict=True)]
+        [numpy_reference.generate(*c, horizon) for c in zip(lat, yaw, v0, v1, strict=True)]
     )
     chex.assert_shape(ours, (n, horizon + 1, 4))
     np.testing.assert_allclose(ours, expected, atol=1e-5)
@@ -100,7 +69,7 @@ def test_float32_generator_stays_within_test_vector_precision_of_float64():
     rng = np.random.default_rng(7)
     args = [rng.uniform(lo, hi, 32) for lo, hi in ((-5, 5), (-30, 30), (0, 10), (0, 10))]
     ours = np.asarray(_batched(10)(*(a.astype(np.float32) for a in args)))
-    expected = np.stack([_numpy_motion_skill(*c, 10) for c in zip(*args, strict=True)])
+    expected = np.stack([numpy_reference.generate(*c, 10) for c in zip(*args, strict=True)])
     np.testing.assert_allclose(ours, expected, atol=1e-4)
 
 
@@ -130,3 +99,19 @@ def test_gradients_are_finite_when_standing_still():
 def test_bad_horizon_raises():
     with pytest.raises(ValueError, match="horizon"):
         reference.generate(0.0, 0.0, 5.0, 5.0, horizon=0)
+
+
+def test_batched_parameters_are_rejected_with_a_hint_to_vmap():
+    with pytest.raises(AssertionError, match="vmap"):
+        reference.generate(jnp.zeros(3), 0.0, 5.0, 5.0)
+    with pytest.raises(AssertionError, match="vmap"):
+        reference.action_to_params(jnp.zeros((2, 3)))
+
+
+def test_reference_cost_matches_the_numpy_transcription():
+    rng = np.random.default_rng(3)
+    generated, window = rng.normal(size=(2, 11, 4))
+    expected = numpy_reference.l1_cost(generated, window)
+    with jax.enable_x64(True):
+        ours = float(reference.reference_cost(generated, window))
+    np.testing.assert_allclose(ours, expected, rtol=1e-12)
