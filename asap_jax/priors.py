@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from asap_jax.agents.sac import SAC, log_prob
+from asap_jax.agents.distribution import log_prob
+from asap_jax.agents.sac import SAC
 from envs import validation
 
 _HALF_LOG_2PIE = 0.5 * math.log(2.0 * math.pi * math.e)

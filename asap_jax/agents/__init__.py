@@ -1,5 +1,6 @@
 """Agents: SAC (the ASAP-RL learner), PPO (control-space baseline), networks and replay."""
 
+from asap_jax.agents.distribution import log_prob
 from asap_jax.agents.ppo import PPO, PPOConfig, PPOState, compute_gae, make_ppo
 from asap_jax.agents.replay import (
     ReplayBuffer,
@@ -7,7 +8,7 @@ from asap_jax.agents.replay import (
     bytes_per_transition,
     make_replay_buffer,
 )
-from asap_jax.agents.sac import SAC, SACConfig, SACState, log_prob, make_sac
+from asap_jax.agents.sac import SAC, SACConfig, SACState, make_sac
 
 __all__ = [
     "PPO",

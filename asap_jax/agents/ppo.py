@@ -21,13 +21,14 @@ import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
 
 from asap_jax.agents import networks
-from asap_jax.agents.sac import gaussian_log_prob
+from asap_jax.agents.distribution import gaussian_log_prob
 from asap_jax.types import Metrics, PyTree
 from envs import validation
 
@@ -258,7 +259,10 @@ def make_ppo(
 
     def update(state: PPOState, batch: PPOBatch, key: jax.Array) -> tuple[PPOState, Metrics]:
         """num_epochs × (N / minibatch_size) Adam steps on a flattened rollout of N steps."""
+        check_obs(batch.obs)
         n = batch.obs.shape[0]
+        chex.assert_shape(batch.raw_action, (n, action_size))
+        chex.assert_shape([batch.log_prob, batch.value, batch.advantage, batch.target], (n,))
         if n % config.minibatch_size:
             raise ValueError(
                 f"rollout of {n} transitions is not divisible by PPOConfig.minibatch_size="

@@ -1,18 +1,11 @@
 """Soft Actor-Critic as released with ASAP-RL (DI-engine 0.2.3 `SACPolicy` / `PriorSAC`).
 
-Reference §7.2 fixes the losses; with a ~ π(·|s) the tanh-Gaussian, u its pre-tanh sample:
-
-    log π(a|s)  = log N(u; μ, σ) − Σ_d log(1 − tanh(u_d)² + 1e−6)
-    y           = r + γ (1 − terminated) (min_i Q'_i(s', a') − α log π(a'|s')),  a' ~ π(·|s')
-    L_critic    = Σ_i mean((Q_i(s, a) − y)²)                  (no ½, summed over both critics)
-    L_actor     = mean(α log π(ã|s) − min_i Q_i(s, ã)),   ã ~ π(·|s) reparameterised
-    L_alpha     = −mean(log α · stop_gradient(log π(ã|s) + H_target)),   H_target = −dim(A)
-
-One update: critic step → actor step (against the updated critics) → α step → Polyak targets
-θ' ← (1 − τ) θ' + τ θ. With `prior_kl`, log π is replaced everywhere above by
-log N(u; μ, σ) − log N(u; μ_prior, σ_prior) (the tanh terms cancel; SPiRL-style KL to a frozen
-prior actor). With `freeze_actor_updates = N`, the first N updates leave the actor, α and their
-optimiser states untouched while the critics train (critic pretraining, reference §7.3).
+The losses (reference §7.2) are in `asap_jax.agents.sac_losses`, the tanh-Gaussian in
+`asap_jax.agents.distribution`. One update: critic step → actor step (against the updated
+critics) → α step → Polyak targets θ' ← (1 − τ) θ' + τ θ. With `prior_kl`, log π is the
+log-ratio to a frozen prior actor (SPiRL-style KL). With `freeze_actor_updates = N`, the first N
+updates leave the actor, α and their optimiser states untouched while the critics train (critic
+pretraining, reference §7.3).
 """
 
 from __future__ import annotations
@@ -23,6 +16,7 @@ import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,11 +24,10 @@ import optax
 from flax import struct
 
 from asap_jax.agents import networks
+from asap_jax.agents.distribution import sample_pre_tanh
+from asap_jax.agents.sac_losses import SACLosses, make_losses
 from asap_jax.types import Metrics, PyTree, Transition
 from envs import validation
-
-TANH_EPS = 1e-6  # the release's epsilon inside log(1 − tanh² + eps)
-_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,43 +117,21 @@ class SAC(NamedTuple):
     policy_params: Callable[[SACState], PyTree]
     actor: networks.Actor
     critic: networks.TwinCritic
-
-
-def gaussian_log_prob(mu: jax.Array, log_std: jax.Array, u: jax.Array) -> jax.Array:
-    """log N(u; μ, exp(log_std)) summed over the last axis. Shapes (..., A) → (...)."""
-    z = (u - mu) * jnp.exp(-log_std)
-    return jnp.sum(-0.5 * z**2 - log_std - _HALF_LOG_2PI, axis=-1)
-
-
-def tanh_log_prob(mu: jax.Array, log_std: jax.Array, u: jax.Array) -> jax.Array:
-    """log π(tanh(u)) of the tanh-Gaussian from the pre-tanh sample u; (..., A) → (...)."""
-    correction = jnp.sum(jnp.log(1.0 - jnp.tanh(u) ** 2 + TANH_EPS), axis=-1)
-    return gaussian_log_prob(mu, log_std, u) - correction
-
-
-def log_prob(
-    mu: jax.Array, log_std: jax.Array, action: jax.Array, *, pre_tanh: bool = False
-) -> jax.Array:
-    """Log-likelihood of a given action under the actor's tanh-Gaussian; (..., A) → (...).
-
-    For supervised actor pretraining on recovered skills.
-
-    Args:
-        mu, log_std: the actor's outputs (see `SAC.actor_distribution`).
-        action: a squashed action in (−1, 1), or the pre-tanh value if `pre_tanh`.
-        pre_tanh: if True, return the Gaussian log-density of the pre-tanh value (no tanh
-            correction), which is the release's pretraining target space.
-    """
-    if pre_tanh:
-        return gaussian_log_prob(mu, log_std, action)
-    u = jnp.arctanh(jnp.clip(action, -1.0 + TANH_EPS, 1.0 - TANH_EPS))
-    return tanh_log_prob(mu, log_std, u)
+    losses: SACLosses
 
 
 def _adam(lr: float, max_grad_norm: float | None) -> optax.GradientTransformation:
     if max_grad_norm is None:
         return optax.adam(lr)
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr))
+
+
+def _apply(
+    optimiser: optax.GradientTransformation, grads: PyTree, opt_state: PyTree, params: PyTree
+) -> tuple[PyTree, PyTree]:
+    """One optimiser step: (new params, new optimiser state)."""
+    updates, opt_state = optimiser.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
 
 
 def _check_like(name: str, given: PyTree, fresh: PyTree) -> None:
@@ -206,6 +177,13 @@ def make_sac(
     target_entropy = (
         -float(action_size) if config.target_entropy is None else float(config.target_entropy)
     )
+    losses = make_losses(
+        actor,
+        critic,
+        gamma=config.gamma,
+        target_entropy=target_entropy,
+        prior_kl=config.prior_kl,
+    )
 
     def check_obs(obs: jax.Array) -> None:
         if tuple(obs.shape[1:]) != obs_shape:
@@ -230,7 +208,7 @@ def make_sac(
         mu, log_std = actor_distribution(actor_params, obs)
         if deterministic:
             return jnp.tanh(mu)
-        return jnp.tanh(mu + jnp.exp(log_std) * jax.random.normal(key, mu.shape))
+        return jnp.tanh(sample_pre_tanh(mu, log_std, key))
 
     def init(key: jax.Array) -> SACState:
         """Fresh networks, optimisers, α = init_alpha."""
@@ -292,19 +270,6 @@ def make_sac(
             num_updates=jnp.zeros((), jnp.int32),
         )
 
-    def sample_with_log_prob(
-        actor_params: PyTree, prior_params: PyTree, obs: jax.Array, key: jax.Array
-    ) -> tuple[jax.Array, jax.Array]:
-        """Reparameterised a = tanh(u) (B, A) and its log π (B,) (or KL log-ratio)."""
-        mu, log_std = actor.apply(actor_params, obs)
-        u = mu + jnp.exp(log_std) * jax.random.normal(key, mu.shape)
-        if config.prior_kl:
-            prior_mu, prior_log_std = jax.lax.stop_gradient(actor.apply(prior_params, obs))
-            logp = gaussian_log_prob(mu, log_std, u) - gaussian_log_prob(prior_mu, prior_log_std, u)
-        else:
-            logp = tanh_log_prob(mu, log_std, u)
-        return jnp.tanh(u), logp
-
     def update(state: SACState, batch: Transition, key: jax.Array) -> tuple[SACState, Metrics]:
         """One SAC gradient update on a batch of B transitions.
 
@@ -324,55 +289,41 @@ def make_sac(
             raise ValueError(
                 f"batch.action has shape {batch.action.shape}, expected (batch, {action_size})"
             )
+        num = batch.obs.shape[0]
+        chex.assert_shape([batch.reward, batch.terminated], (num,))
+        chex.assert_equal_shape([batch.obs, batch.next_obs])
         next_key, actor_key = jax.random.split(key)
         alpha = jnp.exp(state.log_alpha)
+        prior = state.prior_actor_params
 
         # 1. critic step against the soft target from the online actor's a' ~ π(·|s').
-        next_action, next_logp = sample_with_log_prob(
-            state.actor_params, state.prior_actor_params, batch.next_obs, next_key
+        (critic_loss, (q, target)), critic_grads = jax.value_and_grad(
+            losses.critic_loss, has_aux=True
+        )(
+            state.critic_params,
+            state.target_critic_params,
+            state.actor_params,
+            prior,
+            alpha,
+            batch,
+            next_key,
         )
-        next_q = critic.apply(state.target_critic_params, batch.next_obs, next_action)
-        soft_next_v = jnp.min(next_q, axis=0) - alpha * next_logp
-        target = batch.reward + config.gamma * (1.0 - batch.terminated) * soft_next_v
-        target = jax.lax.stop_gradient(target)
-
-        def critic_loss_fn(critic_params: PyTree) -> tuple[jax.Array, jax.Array]:
-            q = critic.apply(critic_params, batch.obs, batch.action)  # (2, B)
-            return jnp.sum(jnp.mean((q - target[None]) ** 2, axis=1)), q
-
-        (critic_loss, q), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
-            state.critic_params
+        critic_params, critic_opt_state = _apply(
+            critic_opt, critic_grads, state.critic_opt_state, state.critic_params
         )
-        critic_updates, critic_opt_state = critic_opt.update(
-            critic_grads, state.critic_opt_state, state.critic_params
-        )
-        critic_params = optax.apply_updates(state.critic_params, critic_updates)
 
         # 2. actor step against the updated critics; α is a constant here.
-        def actor_loss_fn(actor_params: PyTree) -> tuple[jax.Array, jax.Array]:
-            new_action, logp = sample_with_log_prob(
-                actor_params, state.prior_actor_params, batch.obs, actor_key
-            )
-            q_new = jnp.min(critic.apply(critic_params, batch.obs, new_action), axis=0)
-            return jnp.mean(alpha * logp - q_new), logp
-
-        (actor_loss, logp), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
-            state.actor_params
+        (actor_loss, logp), actor_grads = jax.value_and_grad(losses.actor_loss, has_aux=True)(
+            state.actor_params, prior, critic_params, alpha, batch.obs, actor_key
         )
-        actor_updates, new_actor_opt_state = actor_opt.update(
-            actor_grads, state.actor_opt_state, state.actor_params
+        actor_params, actor_opt_state = _apply(
+            actor_opt, actor_grads, state.actor_opt_state, state.actor_params
         )
-        new_actor_params = optax.apply_updates(state.actor_params, actor_updates)
 
         # 3. temperature step in log space with log π detached.
-        logp_detached = jax.lax.stop_gradient(logp)
-
-        def alpha_loss_fn(log_alpha: jax.Array) -> jax.Array:
-            return -jnp.mean(log_alpha * (logp_detached + target_entropy))
-
-        alpha_loss, alpha_grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
-        alpha_updates, new_alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state)
-        new_log_alpha = optax.apply_updates(state.log_alpha, alpha_updates)
+        alpha_loss, alpha_grad = jax.value_and_grad(losses.alpha_loss)(state.log_alpha, logp)
+        alpha_updates, alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state)
+        log_alpha = optax.apply_updates(state.log_alpha, alpha_updates)
 
         # Critic pretraining: actor, α and their Adam moments stay as they were.
         frozen = state.num_updates < config.freeze_actor_updates
@@ -381,18 +332,17 @@ def make_sac(
             return jax.tree.map(lambda n, o: jnp.where(frozen, o, n), new, old)
 
         # 4. Polyak target update, every update (also while the actor is frozen).
-        target_critic_params = optax.incremental_update(
-            critic_params, state.target_critic_params, config.tau
-        )
         new_state = SACState(
-            actor_params=keep_if_frozen(new_actor_params, state.actor_params),
+            actor_params=keep_if_frozen(actor_params, state.actor_params),
             critic_params=critic_params,
-            target_critic_params=target_critic_params,
-            log_alpha=keep_if_frozen(new_log_alpha, state.log_alpha),
-            actor_opt_state=keep_if_frozen(new_actor_opt_state, state.actor_opt_state),
+            target_critic_params=optax.incremental_update(
+                critic_params, state.target_critic_params, config.tau
+            ),
+            log_alpha=keep_if_frozen(log_alpha, state.log_alpha),
+            actor_opt_state=keep_if_frozen(actor_opt_state, state.actor_opt_state),
             critic_opt_state=critic_opt_state,
-            alpha_opt_state=keep_if_frozen(new_alpha_opt_state, state.alpha_opt_state),
-            prior_actor_params=state.prior_actor_params,
+            alpha_opt_state=keep_if_frozen(alpha_opt_state, state.alpha_opt_state),
+            prior_actor_params=prior,
             num_updates=state.num_updates + 1,
         )
         metrics = {
@@ -421,4 +371,5 @@ def make_sac(
         policy_params=lambda state: state.actor_params,
         actor=actor,
         critic=critic,
+        losses=losses,
     )

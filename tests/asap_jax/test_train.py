@@ -2,16 +2,27 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from asap_jax.acting import evaluate, summarise_episodes
 from asap_jax.agents.ppo import PPOConfig, make_ppo
 from asap_jax.agents.sac import SACConfig, make_sac
-from asap_jax.train import CompactReplay, TrainConfig, evaluate, make_train, run
+from asap_jax.testing.fakes import (
+    FAST_COMPILE,
+    MAX_STEPS,
+    PointMass,
+    PointMassParams,
+    fast_jit,
+    render,
+)
+from asap_jax.training import CompactReplay, TrainConfig, compile_run, make_train, run
 from envs.validation import NonFiniteLossError
-from tests.asap_jax.agents.toy_env import FAST_COMPILE, MAX_STEPS, PointMass, fast_jit, render
 
 RANDOM_POLICY_RETURN = -15.0  # uniform random actions on the point mass (≈ −15)
 SOLVED_RETURN = -4.5  # the optimal policy scores ≈ −3
@@ -42,9 +53,9 @@ def test_sac_solves_the_point_mass_task():
     first, last = history.records[0], history.records[-1]
     assert last["env_steps"] == 5 * 250 * 4
     assert last["train/updates"] == 250
-    assert last["eval/return_mean"] > SOLVED_RETURN, history.curve("eval/return_mean")
+    assert last["eval/return"] > SOLVED_RETURN, history.curve("eval/return")
     assert last["eval/success"] >= 0.9
-    assert last["eval/completed"] == 1.0
+    assert last["eval/ended"] == 1.0
     assert first["train/episode_return"] < 0.5 * RANDOM_POLICY_RETURN  # started near random
     assert last["train/alpha"] < 0.2  # temperature tuned down from its initial value
     for name in ("critic_loss", "actor_loss", "alpha_loss", "entropy", "q_mean", "success"):
@@ -79,7 +90,7 @@ def test_ppo_solves_the_point_mass_task():
     last = history.records[-1]
     assert last["env_steps"] == 4 * 10 * 16 * 32
     assert last["train/updates"] == 10 * 4 * (16 * 32 // 128)
-    assert last["eval/return_mean"] > SOLVED_RETURN, history.curve("eval/return_mean")
+    assert last["eval/return"] > SOLVED_RETURN, history.curve("eval/return")
     assert last["eval/success"] >= 0.9
     for name in ("policy_loss", "value_loss", "approx_kl", "clip_fraction", "entropy"):
         assert np.isfinite(last[f"train/{name}"]), name
@@ -109,7 +120,7 @@ def test_vmapped_seeds_are_deterministic_and_key_sensitive():
     )
     assert state.env_steps.shape == (3,)
     for record in history.records:
-        for name in ("train/critic_loss", "train/episode_return", "eval/return_mean"):
+        for name in ("train/critic_loss", "train/episode_return", "eval/return"):
             same_a, same_b, other = record[name]
             assert same_a == same_b, name
             assert same_a != other, name
@@ -157,7 +168,7 @@ def test_evaluate_matches_a_hand_computed_zero_action_rollout():
     env = PointMass()
     key = jax.random.key(7)
     num = 64
-    results = fast_jit(
+    episodes = fast_jit(
         lambda k: evaluate(env, env.default_params, lambda o, _: jnp.zeros_like(o), k, num, 30)
     )(key)
     reset_key, _ = jax.random.split(key)
@@ -165,21 +176,57 @@ def test_evaluate_matches_a_hand_computed_zero_action_rollout():
     d = np.linalg.norm(np.asarray(p0), axis=1)
     start_in_goal = d < 0.1
     returns = np.where(start_in_goal, -d, -MAX_STEPS * d)
-    np.testing.assert_allclose(results["return_mean"], returns.mean(), rtol=1e-5)
-    np.testing.assert_allclose(results["return_std"], returns.std(), rtol=1e-4)
-    np.testing.assert_allclose(results["length_mean"], np.where(start_in_goal, 1, MAX_STEPS).mean())
-    np.testing.assert_allclose(results["success"], start_in_goal.mean())
-    np.testing.assert_allclose(results["final_distance"], d.mean(), rtol=1e-5)
-    assert float(results["completed"]) == 1.0
+    np.testing.assert_allclose(episodes["return"], returns, rtol=1e-5)
+    np.testing.assert_array_equal(episodes["length"], np.where(start_in_goal, 1, MAX_STEPS))
+    np.testing.assert_array_equal(episodes["success"], start_in_goal)
+    np.testing.assert_allclose(episodes["final_distance"], d, rtol=1e-5)
+    np.testing.assert_array_equal(episodes["ended"], 1.0)
+    summary = summarise_episodes(episodes)
+    np.testing.assert_allclose(summary["return"], returns.mean(), rtol=1e-5)
+    np.testing.assert_allclose(summary["return_std"], returns.std(), rtol=1e-4)
 
 
-def test_evaluate_with_a_short_budget_reports_incomplete_episodes():
+def test_evaluate_with_a_short_budget_counts_unfinished_episodes_as_they_stand():
     env = PointMass()
-    results = evaluate(
+    episodes = evaluate(
         env, env.default_params, lambda o, _: jnp.zeros_like(o), jax.random.key(0), 8, 5
     )
-    assert float(results["completed"]) < 1.0
-    assert float(results["length_mean"]) <= 5
+    unfinished = episodes["ended"] == 0
+    assert unfinished.any()
+    assert float(episodes["length"].max()) <= 5
+    np.testing.assert_array_equal(episodes["length"][unfinished], 5)
+    np.testing.assert_array_equal(episodes["success"][unfinished], 0.0)
+    assert np.all(episodes["final_distance"][unfinished] > 0)
+
+
+class _NoReset(PointMass):
+    """The point mass without its auto-reset: an ended episode stands still."""
+
+    def step(self, key, state, action, params):
+        done_before = (state.time >= MAX_STEPS) | (jnp.linalg.norm(state.pos) < 0.1)
+        obs, next_state, reward, terminated, truncated, info = super().step(
+            key, state, action, params
+        )
+        kept = jax.tree.map(
+            lambda a, b: jnp.where(done_before, a, b),
+            state,
+            next_state.replace(pos=info["scene"], time=state.time + 1),
+        )
+        return (
+            info["final_observation"],
+            kept,
+            jnp.where(done_before, 0.0, reward),
+            terminated | done_before,
+            truncated,
+            info,
+        )
+
+
+def test_one_evaluator_gives_the_same_episodes_with_and_without_auto_reset():
+    policy = lambda o, _: -o  # drives to the goal
+    auto = evaluate(PointMass(), PointMassParams(), policy, jax.random.key(2), 16, 30)
+    frozen = evaluate(_NoReset(), PointMassParams(), policy, jax.random.key(2), 16, 30)
+    chex.assert_trees_all_close(auto, frozen)
 
 
 def test_compact_replay_trains_exactly_like_storing_observations():
@@ -347,3 +394,53 @@ def test_non_finite_losses_stop_the_run_and_save_nothing(tmp_path):
         )
     checkpoints = tmp_path / "checkpoints"
     assert not checkpoints.exists() or not any(checkpoints.iterdir())
+
+
+def test_programs_compiled_once_serve_several_runs_and_the_chunk_is_not_retraced():
+    env = PointMass()
+    config = TrainConfig(
+        num_chunks=2,
+        iterations_per_chunk=3,
+        num_envs=2,
+        batch_size=8,
+        replay_capacity=64,
+        min_replay_size=8,
+        eval_episodes=2,
+        eval_max_steps=4,
+    )
+    sac = _sac(env)
+    programs = compile_run(config, env, env.default_params, sac, compiler_options=FAST_COMPILE)
+    _, first = run(
+        config,
+        env,
+        env.default_params,
+        sac,
+        key=jax.random.key(0),
+        progress=False,
+        programs=programs,
+    )
+    assert first.compile_time_s > 0 and env.traces["step"] > 0
+    traced = dict(env.traces)  # while the chunk and the evaluator were compiled
+    longer = dataclasses.replace(config, num_chunks=3)
+    _, second = run(
+        longer,
+        env,
+        env.default_params,
+        sac,
+        key=jax.random.key(1),
+        progress=False,
+        programs=programs,
+    )
+    assert second.compile_time_s == 0.0 and len(second.records) == 3
+    assert env.traces == traced  # five chunks and two evaluations, nothing retraced
+
+
+def test_programs_for_another_config_or_seed_count_are_refused():
+    env = PointMass()
+    config = TrainConfig(num_chunks=1, iterations_per_chunk=1, batch_size=8, min_replay_size=8)
+    programs = compile_run(config, env, env.default_params, _sac(env))
+    other = dataclasses.replace(config, batch_size=16)
+    with pytest.raises(ValueError, match=r"batch_size: 8 \(programs\) vs 16 \(run\)"):
+        run(other, env, env.default_params, _sac(env), key=jax.random.key(0), programs=programs)
+    with pytest.raises(ValueError, match="programs for a single seed"):
+        run(config, env, env.default_params, _sac(env), seeds=[0, 1], programs=programs)

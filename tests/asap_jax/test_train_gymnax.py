@@ -9,9 +9,9 @@ import pytest
 
 from asap_jax.adapters import GymnaxAdapter
 from asap_jax.agents.sac import SACConfig, make_sac
-from asap_jax.train import TrainConfig, run
+from asap_jax.testing.fakes import FAST_COMPILE
+from asap_jax.training import TrainConfig, run
 from asap_jax.types import Environment
-from tests.asap_jax.agents.toy_env import FAST_COMPILE
 
 
 def test_adapter_rescales_actions_to_the_box_and_follows_the_contract():
@@ -68,7 +68,7 @@ def test_sac_trains_on_gymnax_pendulum_through_the_adapter():
     assert last["env_steps"] == 25 * 8 * 2
     assert last["train/episodes"] == 2 and last["train/episode_length"] == 200
     assert last["train/updates"] == 4 * (25 - 3)  # updates start once 64 transitions are in
-    assert last["eval/completed"] == 1.0 and last["eval/length_mean"] == 200
+    assert last["eval/ended"] == 1.0 and last["eval/length"] == 200
     for name in ("critic_loss", "actor_loss", "alpha", "q_mean", "episode_return"):
         assert np.isfinite(last[f"train/{name}"]), name
     assert last["train/episode_return"] < 0  # Pendulum rewards are costs

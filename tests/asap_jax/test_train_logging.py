@@ -5,7 +5,7 @@ from __future__ import annotations
 import struct
 
 from asap_jax.metrics_log import MetricsLogger, ProgressBar, read_jsonl
-from asap_jax.train import History
+from asap_jax.training import History
 
 
 def _read_scalars(logdir):
@@ -33,7 +33,7 @@ def test_logger_writes_jsonl_and_tensorboard_with_prefixes(tmp_path):
             "chunk": 2,
             "env_steps": 20,
             "train/a": 2.0,
-            "eval/return_mean": [1.0, 3.0],
+            "eval/return": [1.0, 3.0],
             "train/none": None,
             "note": "x",
         }
@@ -41,10 +41,10 @@ def test_logger_writes_jsonl_and_tensorboard_with_prefixes(tmp_path):
     logger.close()
     records = read_jsonl(tmp_path / "metrics.jsonl")
     assert [r["chunk"] for r in records] == [1, 2]
-    assert records[1]["eval/return_mean"] == [1.0, 3.0]
+    assert records[1]["eval/return"] == [1.0, 3.0]
     scalars = _read_scalars(tmp_path / "tb")
     assert scalars["train/a"] == [(20, 2.0)]
-    assert scalars["eval/return_mean"] == [(20, 2.0)]  # mean over seeds
+    assert scalars["eval/return"] == [(20, 2.0)]  # mean over seeds
     assert "train/none" not in scalars and "note" not in scalars
 
 
@@ -60,13 +60,13 @@ def test_history_splits_train_and_eval_and_gives_curves():
     h = History(
         records=[
             {"chunk": 1, "env_steps": 100, "train/r": 1.0, "time/chunk_s": 0.1},
-            {"chunk": 2, "env_steps": 200, "train/r": None, "eval/return_mean": 5.0},
+            {"chunk": 2, "env_steps": 200, "train/r": None, "eval/return": 5.0},
         ]
     )
     steps, values = h.curve("train/r")
     assert steps.tolist() == [100] and values.tolist() == [1.0]
     assert [r["chunk"] for r in h.eval] == [2]
-    assert "eval/return_mean" not in h.train[1]
+    assert "eval/return" not in h.train[1]
 
 
 def test_disabled_progress_bar_is_silent(capsys):

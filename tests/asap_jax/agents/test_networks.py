@@ -8,7 +8,7 @@ import numpy as np
 
 from asap_jax.agents import networks
 from asap_jax.agents.sac import SACConfig, make_sac
-from tests.asap_jax.agents.toy_env import fast_jit
+from asap_jax.testing.fakes import fast_jit
 
 
 def test_paper_architecture_at_200x200x5_has_the_released_parameter_counts():

@@ -11,7 +11,7 @@ import pytest
 
 from asap_jax.agents import networks
 from asap_jax.agents.ppo import PPOBatch, PPOConfig, compute_gae, make_ppo
-from tests.asap_jax.agents.toy_env import fast_jit
+from asap_jax.testing.fakes import fast_jit
 
 
 def _numpy_gae(rewards, values, dones, last_value, gamma, lam):

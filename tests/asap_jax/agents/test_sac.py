@@ -11,15 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asap_jax.agents.sac import (
-    SACConfig,
-    gaussian_log_prob,
-    log_prob,
-    make_sac,
-    tanh_log_prob,
-)
+from asap_jax.agents.distribution import gaussian_log_prob, log_prob, tanh_log_prob
+from asap_jax.agents.sac import SACConfig, make_sac
+from asap_jax.testing.fakes import fast_jit
 from asap_jax.types import Transition
-from tests.asap_jax.agents.toy_env import fast_jit
 
 OBS_DIM, ACTION_SIZE, BATCH = 1, 1, 4
 REWARD = np.array([1.0, -0.5, 0.25, 0.0], np.float32)
