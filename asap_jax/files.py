@@ -146,20 +146,33 @@ def _leaf_text(x: Any) -> str:
 def check_tree(saved: PyTree, template: PyTree, *, path: str | os.PathLike, what: str) -> None:
     """Raises FileValidationError at the first leaf where ``saved`` and ``template`` differ in
     path, shape or dtype (``saved`` as restored from the file, ``template`` this run's)."""
-    saved_leaves = dict(
-        (jax.tree_util.keystr(p), x) for p, x in jax.tree_util.tree_leaves_with_path(saved)
-    )
-    want_leaves = dict(
-        (jax.tree_util.keystr(p), x) for p, x in jax.tree_util.tree_leaves_with_path(template)
-    )
-    for name, want in want_leaves.items():
-        if name not in saved_leaves:
+    check_leaves(_leaves_by_path(saved), _leaves_by_path(template), path=path, what=what)
+
+
+def _leaves_by_path(tree: PyTree) -> dict[str, Any]:
+    return {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_leaves_with_path(tree)}
+
+
+def check_leaves(
+    saved: dict[str, Any], expected: dict[str, Any], *, path: str | os.PathLike, what: str
+) -> None:
+    """Raises FileValidationError at the first leaf where ``saved`` and ``expected`` differ.
+
+    Args:
+        saved: the file's leaves by path (``jax.tree_util.keystr``); values with ``shape`` and
+            ``dtype`` (arrays or ``jax.ShapeDtypeStruct``).
+        expected: this run's leaves, likewise.
+        path: the file (for the message).
+        what: what the file holds, e.g. "actor network".
+    """
+    for name, want in expected.items():
+        if name not in saved:
             raise FileValidationError(
                 f"{path} is not a {what} of this run: it has no leaf {name} (it holds "
-                f"{len(saved_leaves)} leaves, this run's {what} {len(want_leaves)}; another "
+                f"{len(saved)} leaves, this run's {what} {len(expected)}; another "
                 "architecture?). Delete it to redo the stage."
             )
-        got = saved_leaves[name]
+        got = saved[name]
         if not hasattr(got, "shape") or not hasattr(got, "dtype"):
             raise FileValidationError(
                 f"{path}: leaf {name} is a {type(got).__name__}, not an array. Delete the file "
@@ -175,7 +188,7 @@ def check_tree(saved: PyTree, template: PyTree, *, path: str | os.PathLike, what
                 f"this run's {what}{hint}; it was written with another configuration. Delete it "
                 "to redo the stage."
             )
-    extra = sorted(set(saved_leaves) - set(want_leaves))
+    extra = sorted(set(saved) - set(expected))
     if extra:
         raise FileValidationError(
             f"{path} is not a {what} of this run: it has the extra leaf {extra[0]} (another "
@@ -184,8 +197,10 @@ def check_tree(saved: PyTree, template: PyTree, *, path: str | os.PathLike, what
 
 
 def load_params(path: str | os.PathLike, template: PyTree, *, what: str = "network") -> PyTree:
-    """Network parameters saved as ``flax.serialization.to_bytes(params)``, checked against
-    ``template`` (tree structure, every leaf's shape and dtype) before they are used.
+    """Network parameters saved as ``flax.serialization.to_bytes(params)`` (a flax msgpack
+    file), checked against ``template`` (tree structure, every leaf's shape and dtype) before
+    they are used. Networks written by ``asap_jax.checkpoint.save_params`` are orbax
+    directories instead, read by ``asap_jax.checkpoint.load_params``.
 
     Raises:
         FileValidationError: unreadable, truncated, not msgpack, or another network.
