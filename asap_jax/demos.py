@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asap_jax.experts import RuleExpertConfig, expert_action
 from asap_jax.files import (
     READ_ERRORS,
     FileValidationError,
@@ -35,6 +34,7 @@ from asap_jax.files import (
 )
 from envs import validation
 from envs.ego import bicycle_step
+from envs.highway.expert import RuleExpertConfig, expert_action
 from envs.highway.state import EnvState
 
 FORMAT_VERSION = 1

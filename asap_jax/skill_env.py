@@ -1,7 +1,9 @@
 """The skill-space environment: one action = one motion skill = T simulation steps (a semi-MDP).
 
-``SkillEnv`` wraps a control-space environment with the ``envs`` functional API and a
-``transition(key, state, move_ego, params)`` building block (``envs.HighwayEnv``). Each ``step``
+``SkillEnv`` is an ``envs.Wrapper`` around a scene environment (``envs.types.SceneEnv``: the
+functional API plus the ``transition(key, state, move_ego, params)`` building block, as
+``envs.HighwayEnv``); it keeps the scene's state, spaces and contract and replaces the action
+space and ``step``. Each ``step``
 turns an action in [-1, 1]^k into a skill, executes it over T simulation steps inside one
 ``lax.scan`` and computes the observation once, at the end:
 
@@ -31,19 +33,31 @@ from asap_jax import SKILL_GYM_ID, skills
 from asap_jax.skills import reference as reference_skills
 from envs import ego as ego_lib
 from envs import validation
+from envs.wrappers import Wrapper
 
 SkillKind = Literal["paper", "reference", "constant"]
 SKILL_KINDS = ("paper", "reference", "constant")
 # Longest horizon of the reference generator: its 30-m path at 1 m per step at most.
 REFERENCE_MAX_HORIZON = 29
+# What the action components stand for, per skill kind (for error messages).
+_LAYOUTS = {
+    "paper": "[y_e, φ_e, v_e, a_e]",
+    "reference": "[lateral offset, yaw, end speed]",
+    "constant": "[steer, accel]",
+}
 
 
-class SkillEnv:
+class SkillEnv(Wrapper):
     """Motion-skill actions over a control-space environment.
 
+    Everything but the action space, ``reset`` and ``step`` is forwarded to ``env``
+    (``envs.Wrapper``): ``config``, the observation spaces, ``default_params``,
+    ``reset_state``, ``observe``, ``transition`` (one simulation step), ``end_flags``,
+    ``metrics``, ``timed_out`` and ``scene``. Like every wrapper it hashes and compares by
+    identity.
+
     Args:
-        env: the control-space environment (``envs.HighwayEnv`` or a wrapper exposing its
-            ``transition``, ``reset_state``, ``observe`` and ``config``).
+        env: the control-space scene environment (``envs.HighwayEnv`` or a wrapper of one).
         skill: ``"paper"``, ``"reference"`` or ``"constant"``.
         horizon: T, simulation steps per skill (the paper's ablation uses 1, 5, 10 and 20).
         space: the paper skill space; defaults to ``SkillSpace(horizon=horizon, dt=env dt)``.
@@ -66,7 +80,7 @@ class SkillEnv:
                 "the reference generator's 30-m path supports horizons up to "
                 f"{REFERENCE_MAX_HORIZON} steps (1 m per step at most); got {horizon}."
             )
-        self.env = env
+        super().__init__(env)
         self.skill = skill
         self.horizon = horizon
         if space is None:
@@ -82,40 +96,14 @@ class SkillEnv:
     # ------------------------------------------------------------------ contract
 
     @property
-    def config(self):
-        """The wrapped environment's static config."""
-        return self.env.config
-
-    @property
     def action_size(self) -> int:
         """4 for paper skills, 3 for reference skills, 2 for constant controls."""
         return {"paper": 4, "reference": 3, "constant": 2}[self.skill]
 
-    @property
-    def observation_shape(self):
-        """Shape of one observation (as the wrapped environment)."""
-        return self.env.observation_shape
-
-    @property
-    def observation_dtype(self):
-        """dtype of one observation (as the wrapped environment)."""
-        return self.env.observation_dtype
-
-    def default_params(self):
-        """The wrapped environment's default parameters."""
-        return self.env.default_params()
-
-    def reset_state(self, key: jax.Array, params: Any) -> Any:
-        """A new episode's state, without the observation."""
-        return self.env.reset_state(key, params)
-
     def reset(self, key: jax.Array, params: Any) -> tuple[Any, Any]:
-        """Start an episode. Returns ``(obs, state)``; the state is the scene's own state."""
+        """Start an episode from one PRNG key. Returns ``(obs, state)``, the scene's own state."""
+        validation.check_key("SkillEnv.reset", key)
         return self.env.reset(key, params)
-
-    def observe(self, state: Any, params: Any) -> Any:
-        """The observation of ``state`` (computed once per skill)."""
-        return self.env.observe(state, params)
 
     # ------------------------------------------------------------------ skills
 
@@ -167,13 +155,14 @@ class SkillEnv:
             and event flags, ``"trajectory"`` (T, 2) planned positions, ``"executed"`` (T, 5)
             ego states [x, y, heading, speed, accel], ``"theta"`` and ``"sim_steps"`` (steps
             executed before the episode ended, ≤ T).
+
+        Raises:
+            ValueError: (at trace time) a key or action of the wrong shape or dtype; actions
+                are (action_size,) floats, one per environment (batch with ``jax.vmap``).
         """
-        action = jnp.asarray(action)
-        if action.shape != (self.action_size,):
-            raise ValueError(
-                f"SkillEnv({self.skill!r}).step expects one action of shape ({self.action_size},) "
-                f"in [-1, 1]; got shape {action.shape}. Batch with jax.vmap."
-            )
+        owner = f"SkillEnv({self.skill!r}).step"
+        validation.check_key(owner, key)
+        action = validation.check_action(owner, action, self.action_size, _LAYOUTS[self.skill])
         positions, theta = self.plan(state, action)
         control = ego_lib.sanitize_action(action)
 

@@ -34,9 +34,12 @@ class Environment(Protocol):
     Attributes:
         action_size: number of action dimensions. Actions are float32 in [-1, 1]^action_size;
             mapping them to physical units is the environment's job.
-        observation_shape: shape of one observation, e.g. `(obs_dim,)` or `(H, W, C)`.
-        observation_dtype: `float32` for vector observations or `uint8` for images (H, W, C);
-            networks scale uint8 images to [0, 1] themselves.
+        observation_shape: shape of one observation, e.g. `(obs_dim,)` or `(H, W, C)`; an
+            environment with dict observations gives a dict of shapes (the highway env's
+            `"both"` mode: `{"vector": (obs_dim,), "bev": (H, W, C)}`).
+        observation_dtype: `float32` for vector observations or `uint8` for images (H, W, C)
+            (a dict of dtypes for dict observations); networks scale uint8 images to [0, 1]
+            themselves.
 
     Auto-reset: when `terminated | truncated`, `step` returns the observation and state of a new
     episode, and `info["final_observation"]` holds the true last observation of the finished
@@ -53,16 +56,19 @@ class Environment(Protocol):
     """
 
     action_size: int
-    observation_shape: tuple[int, ...]
+    observation_shape: tuple[int, ...] | dict[str, tuple[int, ...]]
     observation_dtype: Any
 
-    def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
-        """Starts an episode. Returns `(obs, state)`, obs of shape `observation_shape`."""
+    def reset(self, key: jax.Array, params: EnvParams) -> tuple[PyTree, EnvState]:
+        """Starts an episode. Returns `(obs, state)`, obs of shape `observation_shape`.
+
+        The observation is an array, or a dict of arrays where `observation_shape` is a dict.
+        """
         ...
 
     def step(
         self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
-    ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, Info]:
+    ) -> tuple[PyTree, EnvState, jax.Array, jax.Array, jax.Array, Info]:
         """Advances one decision step with `action` of shape `(action_size,)` in [-1, 1].
 
         Returns:

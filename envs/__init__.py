@@ -5,7 +5,8 @@ Importing the package registers the Gymnasium ids ``asap_jax/Highway-v0`` and
 
 ``envs.make("highway", **overrides) -> (env, params)``; ``overrides`` may name any field of
 ``HighwayConfig`` (static: shapes, episode generation) or ``EnvParams`` (traced: behaviour gains,
-speeds, reward weights).
+speeds, reward weights). ``envs.types.SceneEnv`` is the contract the environment and every
+``envs.Wrapper`` implement.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from envs.highway.config import (
 from envs.highway.env import HighwayEnv
 from envs.highway.state import Ego, EnvState, Traffic
 from envs.road import Road
+from envs.types import SceneEnv
 from envs.wrappers import AutoResetWrapper, VmapWrapper, Wrapper
 
 __all__ = [
@@ -37,6 +39,7 @@ __all__ = [
     "HighwayConfig",
     "HighwayEnv",
     "Road",
+    "SceneEnv",
     "Traffic",
     "VmapWrapper",
     "Wrapper",

@@ -35,8 +35,8 @@ from envs.gym_ids import (
     register_highway_envs,
 )
 from envs.highway.config import HighwayConfig
-from envs.highway.state import EnvState
 from envs.render import render_rgb
+from envs.types import SceneEnv
 
 __all__ = [
     "ENTRY_POINT",
@@ -49,44 +49,16 @@ __all__ = [
 ]
 
 
-# Attribute names under which a wrapping state or env keeps the highway one.
-_NESTED_FIELDS = ("inner", "env_state", "state", "env", "base_env")
-
-
-def _scene_of(state: Any) -> EnvState:
-    """The highway ``EnvState`` inside ``state``: the state itself or a nested ``.inner`` etc."""
-    pending, seen = [state], 0
-    while pending and seen < 8:
-        candidate = pending.pop(0)
-        seen += 1
-        if isinstance(candidate, EnvState):
-            return candidate
-        pending.extend(
-            getattr(candidate, name) for name in _NESTED_FIELDS if hasattr(candidate, name)
-        )
-    raise TypeError(
-        f"Cannot find a highway EnvState in a state of type {type(state).__name__}; a wrapping "
-        f"state must keep it in one of the fields {', '.join(_NESTED_FIELDS)}."
-    )
-
-
 def _highway_config_of(env: Any) -> HighwayConfig:
-    """The ``HighwayConfig`` of ``env`` or of an environment or config it wraps."""
-    pending, seen = [env], 0
-    while pending and seen < 8:
-        candidate = pending.pop(0)
-        seen += 1
-        if isinstance(candidate, HighwayConfig):
-            return candidate
-        pending.extend(
-            getattr(candidate, name)
-            for name in ("config", *_NESTED_FIELDS, "highway")
-            if hasattr(candidate, name)
+    """The ``HighwayConfig`` of a scene environment (``envs.types.SceneEnv``)."""
+    config = env.config if isinstance(env, SceneEnv) else None
+    if not isinstance(config, HighwayConfig):
+        raise TypeError(
+            f"Cannot render an environment of type {type(env).__name__}: render_mode='rgb_array' "
+            "needs a scene environment (envs.types.SceneEnv: a highway env or a wrapper of one) "
+            "whose config is a HighwayConfig."
         )
-    raise TypeError(
-        f"Cannot find a HighwayConfig on an environment of type {type(env).__name__}, so it "
-        "cannot be rendered; render_mode='rgb_array' needs a highway env or a wrapper of one."
-    )
+    return config
 
 
 def _space(shape: Any, dtype: Any) -> spaces.Space:
@@ -114,7 +86,8 @@ class FunctionalGymEnv(gymnasium.Env):
         env: functional environment (``reset``, ``step``, ``action_size``, ``observation_shape``,
             ``observation_dtype``; ``default_params()`` when ``params`` is omitted).
         params: traced parameters passed to every ``reset``/``step``.
-        render_mode: ``None`` or ``"rgb_array"`` (``render_rgb`` of the highway scene).
+        render_mode: ``None`` or ``"rgb_array"`` (``render_rgb`` of the highway scene
+            ``env.scene(state)``; needs an ``envs.types.SceneEnv``).
         render_size_px: side of the rendered frame in pixels.
         render_meters_per_px: ground resolution of the rendered frame, m/px.
 
@@ -146,13 +119,13 @@ class FunctionalGymEnv(gymnasium.Env):
         self.observation_space = _space(env.observation_shape, env.observation_dtype)
         self._reset_fn = jax.jit(env.reset)
         self._step_fn = jax.jit(env.step)
-        self._render_fn: Callable[[EnvState], jax.Array] | None = None
+        self._render_fn: Callable[[Any], jax.Array] | None = None
         if render_mode == "rgb_array":
             config = _highway_config_of(env)
             self._render_fn = jax.jit(
-                lambda scene: render_rgb(
+                lambda state: render_rgb(
                     config,
-                    scene,
+                    env.scene(state),
                     size_px=render_size_px,
                     meters_per_px=render_meters_per_px,
                 )
@@ -196,7 +169,7 @@ class FunctionalGymEnv(gymnasium.Env):
             return None
         if self._state is None:
             raise gymnasium.error.ResetNeeded("Call reset() before render().")
-        return np.asarray(self._render_fn(_scene_of(self._state)))
+        return np.asarray(self._render_fn(self._state))
 
 
 def make_gym_env(

@@ -351,3 +351,59 @@ def check_finite_metrics(
         if hint:
             message += f" {hint}"
         raise NonFiniteLossError(message)
+
+
+def check_action(owner: str, action: Any, size: int, layout: str = "") -> Any:
+    """One action of shape ``(size,)`` with a floating dtype, as an array (checked at trace time).
+
+    Only the static shape and dtype are checked, so this works on tracers inside ``jit`` and
+    ``vmap`` (where it sees the per-environment shape) and changes no value.
+
+    Args:
+        owner: the entry point, e.g. ``"HighwayEnv.step"``.
+        action: the action given (array-like).
+        size: the expected length.
+        layout: what the components are, e.g. ``"[steer, accel]"``.
+
+    Returns:
+        ``jnp.asarray(action)``.
+
+    Raises:
+        ValueError: wrong shape or a non-floating dtype; the message names the expected shape.
+    """
+    import jax.numpy as jnp
+
+    action = jnp.asarray(action)
+    expected = f"shape ({size},)" + (f" {layout}" if layout else "") + " in [-1, 1]"
+    if action.shape != (size,):
+        raise ValueError(
+            f"{owner}: action must have {expected}; got shape {action.shape}. Batch with jax.vmap."
+        )
+    if not jnp.issubdtype(action.dtype, jnp.floating):
+        raise ValueError(
+            f"{owner}: action must be a float array of {expected}; got {action.dtype}."
+        )
+    return action
+
+
+def check_key(owner: str, key: Any) -> Any:
+    """One PRNG key: a typed key of shape () or a raw uint32 key of shape (2,) (trace time).
+
+    Raises:
+        ValueError: anything else, e.g. a batch of keys (batch with ``jax.vmap``) or an integer
+            seed (wrap it in ``jax.random.key``).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    dtype, shape = getattr(key, "dtype", None), getattr(key, "shape", None)
+    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+        if shape == ():
+            return key
+    elif dtype == jnp.uint32 and shape == (2,):
+        return key
+    got = f"shape {shape}, dtype {dtype}" if dtype is not None else type(key).__name__
+    raise ValueError(
+        f"{owner}: key must be one PRNG key (jax.random.key(seed), shape (), or "
+        f"jax.random.PRNGKey(seed), shape (2,) uint32); got {got}. Batch with jax.vmap."
+    )

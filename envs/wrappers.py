@@ -1,33 +1,42 @@
 """Wrappers around the functional environment contract, each with one job.
 
-Every wrapper exposes the same surface as the environment it wraps: ``reset(key, params)``,
-``step(key, state, action, params)``, ``observe(state, params)``, ``action_size``,
-``observation_shape``, ``observation_dtype`` and ``default_params()``; other attributes are
-forwarded to the wrapped environment.
+Every wrapper exposes the surface of the environment it wraps: the ``envs.types.SceneEnv``
+members (``reset``, ``step``, ``reset_state``, ``observe``, ``transition``, ``end_flags``,
+``metrics``, ``timed_out``, ``scene``, ``config``, ``action_size``, ``observation_shape``,
+``observation_dtype`` and ``default_params()``) are forwarded explicitly, so structural checks
+such as ``isinstance(wrapper, SceneEnv)`` see them; other attributes are forwarded through
+``__getattr__``. A wrapper that changes one of them overrides it; one that wraps the state in
+a pytree of its own also overrides ``scene``.
+
+Wrappers compare and hash by identity, like the environments they wrap, so jitted functions
+that take one as a static argument retrace only for a new wrapper object.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from envs.highway.state import Ego, EnvState
+
 
 class Wrapper:
-    """Forwards everything to the wrapped environment."""
+    """Forwards everything to the wrapped environment.
+
+    Args:
+        env: the wrapped environment (``envs.HighwayEnv`` or another wrapper).
+    """
 
     def __init__(self, env: Any):
         self.env = env
 
     def __getattr__(self, name: str) -> Any:
+        if name == "env":  # not set yet (a copy or unpickling in progress)
+            raise AttributeError(name)
         return getattr(self.env, name)
-
-    def reset(self, key, params):
-        return self.env.reset(key, params)
-
-    def step(self, key, state, action, params):
-        return self.env.step(key, state, action, params)
 
     @property
     def unwrapped(self) -> Any:
@@ -36,6 +45,72 @@ class Wrapper:
         while isinstance(env, Wrapper):
             env = env.env
         return env
+
+    # ------------------------------------------------------------------ spaces and config
+
+    @property
+    def config(self) -> Any:
+        """The wrapped environment's static config."""
+        return self.env.config
+
+    @property
+    def action_size(self) -> int:
+        """Number of action dimensions (as the wrapped environment)."""
+        return self.env.action_size
+
+    @property
+    def observation_shape(self) -> Any:
+        """Shape of one observation (as the wrapped environment)."""
+        return self.env.observation_shape
+
+    @property
+    def observation_dtype(self) -> Any:
+        """dtype of one observation (as the wrapped environment)."""
+        return self.env.observation_dtype
+
+    def default_params(self) -> Any:
+        """The wrapped environment's default parameters."""
+        return self.env.default_params()
+
+    # ------------------------------------------------------------------ episode
+
+    def reset_state(self, key: jax.Array, params: Any) -> Any:
+        """A new episode's state, without the observation."""
+        return self.env.reset_state(key, params)
+
+    def reset(self, key: jax.Array, params: Any) -> tuple[Any, Any]:
+        """Start an episode. Returns ``(obs, state)``."""
+        return self.env.reset(key, params)
+
+    def step(self, key: jax.Array, state: Any, action: jax.Array, params: Any) -> tuple:
+        """One decision step: ``(obs, state, reward, terminated, truncated, info)``."""
+        return self.env.step(key, state, action, params)
+
+    def observe(self, state: Any, params: Any) -> Any:
+        """The observation of ``state``."""
+        return self.env.observe(state, params)
+
+    def transition(
+        self, key: jax.Array, state: Any, move_ego: Callable[[Ego], Ego], params: Any
+    ) -> tuple:
+        """One simulation step of the wrapped environment, without the observation."""
+        return self.env.transition(key, state, move_ego, params)
+
+    def end_flags(self, state: Any) -> tuple[jax.Array, jax.Array]:
+        """``(terminated, truncated)`` of ``state``."""
+        return self.env.end_flags(state)
+
+    def metrics(self, state: Any) -> dict[str, jax.Array]:
+        """Episode metrics of ``state``."""
+        return self.env.metrics(state)
+
+    def timed_out(self, state: Any) -> jax.Array:
+        """Whether the time limit ended the episode of ``state``."""
+        return self.env.timed_out(state)
+
+    def scene(self, state: Any) -> EnvState:
+        """The highway ``EnvState`` inside ``state``."""
+        return self.env.scene(state)
 
 
 def _select(pred: jax.Array, on_true: Any, on_false: Any) -> Any:
@@ -55,6 +130,7 @@ class AutoResetWrapper(Wrapper):
     """
 
     def step(self, key, state, action, params):
+        """One step of the wrapped environment, then a reset where the episode ended."""
         step_key, reset_key = jax.random.split(key)
         obs, next_state, reward, terminated, truncated, info = self.env.step(
             step_key, state, action, params
@@ -68,16 +144,24 @@ class AutoResetWrapper(Wrapper):
 
 
 class VmapWrapper(Wrapper):
-    """Batches ``reset`` and ``step`` over a leading axis of keys, states and actions.
+    """Batches ``reset``, ``step``, ``observe`` and ``scene`` over a leading axis.
 
-    ``params`` are shared by every environment; ``reset`` takes a batch of keys (B, 2).
+    ``params`` are shared by every environment; ``reset`` takes a batch of keys (B, 2) (or (B,)
+    typed keys), ``step`` batches of keys, states and actions (B, action_size).
     """
 
     def reset(self, key, params):
+        """Start B episodes from B keys. Returns ``(obs, state)`` with a leading axis B."""
         return jax.vmap(self.env.reset, in_axes=(0, None))(key, params)
 
     def step(self, key, state, action, params):
+        """Advance B environments one decision step each."""
         return jax.vmap(self.env.step, in_axes=(0, 0, 0, None))(key, state, action, params)
 
     def observe(self, state, params):
+        """The observations of B states."""
         return jax.vmap(self.env.observe, in_axes=(0, None))(state, params)
+
+    def scene(self, state):
+        """The B highway scenes of B states, as one ``EnvState`` with a leading axis B."""
+        return jax.vmap(self.env.scene)(state)

@@ -1,20 +1,10 @@
-"""The highway environment: reset, step, events, reward and metrics as pure functions.
+"""The highway environment: reset, step, observation and metrics as pure functions.
 
 One call of ``step`` advances the scene by ``config.dt`` (0.1 s), in the original's order: the ego
 moves first (by the kinematic bicycle, or to a given trajectory point), then traffic reacts to the
-new ego position with IDM and MOBIL and moves, then events (collision, leaving the road, arrival,
-time limit), the passed-cars bookkeeping and the reward are evaluated on the new scene.
-
-Reward per step (weights in ``EnvParams``):
-    progress      ``reward_progress`` x change of floor(distance along the road / 10 m)
-                  (+1 for every 10 m gained, -1 when falling back below a multiple);
-    destination   ``reward_destination`` on arrival without a crash;
-    crash         ``reward_crash`` on an ego-traffic collision;
-    out of road   ``reward_out_of_road`` when the ego footprint crosses a road edge;
-    pass car      ``reward_pass_car`` x change in the number of vehicles counted as passed
-                  (a vehicle counts once it has been ahead of the ego and is then behind it,
-                  within ``perception_range_m``; it stops counting if it gets ahead again);
-    timeout       ``reward_timeout`` when the time limit is reached.
+new ego position with IDM and MOBIL and moves, then the events (``envs.highway.events``:
+collision, leaving the road, arrival, time limit), the passed-cars bookkeeping and the reward
+(``envs.highway.reward``, which lists the terms) are evaluated on the new scene.
 
 A step on a finished episode (``state.done``) changes nothing and returns zero reward, so a
 fixed-length scan over an episode that ends early freezes at its last state.
@@ -30,15 +20,27 @@ import jax.numpy as jnp
 
 from envs import ego as ego_lib
 from envs import road as road_lib
+from envs import spawn as spawn_lib
 from envs import traffic as traffic_lib
 from envs import validation
-from envs.geometry import box_corners, boxes_overlap
+from envs.highway import events as events_lib
+from envs.highway import reward as reward_lib
 from envs.highway.config import EnvParams, HighwayConfig, default_params
-from envs.highway.state import Ego, EnvState
+from envs.highway.reward import REWARD_TERMS
+from envs.highway.state import Ego, EnvState, Traffic
 from envs.road import Road
 
+__all__ = [
+    "EGO_FEATURES",
+    "METRIC_NAMES",
+    "REWARD_TERMS",
+    "VEHICLE_FEATURES",
+    "HighwayEnv",
+    "sample_road",
+    "vector_observation",
+]
+
 METRIC_NAMES = ("success", "road_completion", "collision", "passed_cars", "timeout", "mean_speed")
-REWARD_TERMS = ("progress", "destination", "crash", "out_of_road", "pass_car", "timeout")
 EGO_FEATURES = 7
 VEHICLE_FEATURES = 5
 
@@ -112,7 +114,13 @@ class HighwayEnv:
     # ------------------------------------------------------------------ reset
 
     def reset_state(self, key: jax.Array, params: EnvParams) -> EnvState:
-        """A new episode's state, without computing the observation."""
+        """A new episode's state, without computing the observation.
+
+        Args:
+            key: one PRNG key (``jax.random.key`` () or ``jax.random.PRNGKey`` (2,) uint32).
+            params: traced parameters.
+        """
+        validation.check_key("HighwayEnv.reset_state", key)
         c = self.config
         road_key, speed_key, lane_key, traffic_key = jax.random.split(key, 4)
         road = sample_road(road_key, c)
@@ -134,7 +142,7 @@ class HighwayEnv:
             accel=zero,
             steer=zero,
         )
-        traffic = traffic_lib.spawn_traffic(
+        traffic = spawn_lib.spawn_traffic(
             traffic_key, c, params, road, lane_speeds, ego_s, ego_lane
         )
         pose = jnp.stack([traffic.x, traffic.y, traffic.heading], axis=-1)
@@ -161,7 +169,8 @@ class HighwayEnv:
         )
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[Any, EnvState]:
-        """Start an episode. Returns ``(obs, state)``."""
+        """Start an episode from one PRNG key. Returns ``(obs, state)``."""
+        validation.check_key("HighwayEnv.reset", key)
         state = self.reset_state(key, params)
         return self.observe(state, params), state
 
@@ -172,17 +181,24 @@ class HighwayEnv:
     ) -> tuple[Any, EnvState, jax.Array, jax.Array, jax.Array, dict]:
         """Advance one ``dt`` with a control action ``[steer, accel]`` in [-1, 1]^2.
 
+        Args:
+            key: one PRNG key.
+            state: current state.
+            action: (2,) float [steer, accel] in [-1, 1].
+            params: traced parameters.
+
         Returns:
             ``(obs, state, reward, terminated, truncated, info)``; ``info`` holds
             ``"reward_terms"`` and ``"metrics"`` (episode metrics, final on the last step) and
             the event flags.
+
+        Raises:
+            ValueError: (at trace time) a key or action of the wrong shape or dtype.
         """
-        action = jnp.asarray(action)
-        if action.shape != (self.action_size,):
-            raise ValueError(
-                f"HighwayEnv.step expects one action of shape ({self.action_size},) "
-                f"[steer, accel] in [-1, 1]; got shape {action.shape}. Batch with jax.vmap."
-            )
+        validation.check_key("HighwayEnv.step", key)
+        action = validation.check_action(
+            "HighwayEnv.step", action, self.action_size, "[steer, accel]"
+        )
         state, reward, terminated, truncated, info = self.transition(
             key, state, lambda ego: ego_lib.bicycle_step(self.config, ego, action), params
         )
@@ -197,11 +213,13 @@ class HighwayEnv:
         a NaN coordinate keeps the ego's, ±inf and far targets are approached by at most
         ``ego_max_speed * dt``, so the ego speed stays within [0, ego_max_speed].
         """
+        validation.check_key("HighwayEnv.step_to", key)
         position = jnp.asarray(position)
-        if position.shape != (2,):
+        if position.shape != (2,) or not jnp.issubdtype(position.dtype, jnp.floating):
             raise ValueError(
-                "HighwayEnv.step_to expects one world position of shape (2,) [x, y] in m; got "
-                f"shape {position.shape}. Batch with jax.vmap."
+                "HighwayEnv.step_to: position must be one float world position of shape (2,) "
+                f"[x, y] in m; got shape {position.shape}, dtype {position.dtype}. Batch with "
+                "jax.vmap."
             )
         state, reward, terminated, truncated, info = self.transition(
             key, state, lambda ego: ego_lib.follow_pose(self.config, ego, position), params
@@ -228,13 +246,14 @@ class HighwayEnv:
         """
         del key
         c = self.config
-        road = state.road
+        # 1. The ego moves first.
         ego = move_ego(state.ego)
-        ego_s, ego_d = road_lib.to_frenet(road, jnp.stack([ego.x, ego.y]))
+        ego_s, ego_d = road_lib.to_frenet(state.road, jnp.stack([ego.x, ego.y]))
+        # 2. Traffic reacts to the new ego position.
         traffic = traffic_lib.step_traffic(
             c,
             params,
-            road,
+            state.road,
             state.lane_speeds,
             state.traffic,
             ego_s,
@@ -243,77 +262,26 @@ class HighwayEnv:
             c.ego_length_m,
             c.ego_width_m,
         )
-
-        # Events on the new scene.
-        ego_box = jnp.stack(
-            [ego.x, ego.y, ego.heading, jnp.float32(c.ego_length_m), jnp.float32(c.ego_width_m)]
+        # 3. Events on the new scene, this step counted.
+        events = events_lib.detect(
+            c, state.road, ego, ego_s, traffic, state.step + 1, state.time_limit
         )
-        traffic_box = jnp.stack(
-            [traffic.x, traffic.y, traffic.heading, traffic.length, traffic.width], axis=-1
+        # 4. Passed cars, progress and the reward terms.
+        traffic = reward_lib.update_passed(c, ego, ego_s, traffic)
+        passed = reward_lib.passed_count(traffic)
+        units = reward_lib.progress_units(params, ego_s, state.start_s)
+        terms = reward_lib.reward_terms(
+            params, events, units - state.progress_units, passed - state.passed_count
         )
-        crashed = jnp.any(traffic.valid & boxes_overlap(ego_box[None], traffic_box))
-        corners = box_corners(
-            ego.x, ego.y, ego.heading, jnp.float32(c.ego_length_m), jnp.float32(c.ego_width_m)
-        )
-        corner_s, corner_d = road_lib.to_frenet(road, corners)
-        right, left = road_lib.edges(road)
-        out_of_road = jnp.any(corner_d < right) | jnp.any(corner_d > left) | jnp.any(corner_s < 0)
-        arrived = (ego_s >= road.length - c.arrival_margin_m) & ~out_of_road & ~crashed
-        step = state.step + 1
-        failed = crashed | out_of_road
-        timed_out = (step >= state.time_limit) & ~failed & ~arrived
-
-        # Passed-cars bookkeeping within the perception range.
-        dist = jnp.hypot(traffic.x - ego.x, traffic.y - ego.y)
-        seen = traffic.valid & (dist <= c.perception_range_m)
-        ahead = traffic.s > ego_s
-        seen_ahead = traffic.seen_ahead | (seen & ahead)
-        passed = jnp.where(seen, seen_ahead & ~ahead, traffic.passed)
-        traffic = traffic.replace(seen_ahead=seen_ahead, passed=passed)
-        passed_count = jnp.sum(passed).astype(jnp.int32)
-
-        units = jnp.floor((ego_s - state.start_s) / params.progress_unit_m).astype(jnp.int32)
-        terms = {
-            "progress": params.reward_progress * (units - state.progress_units),
-            "destination": params.reward_destination * arrived,
-            "crash": params.reward_crash * crashed,
-            "out_of_road": params.reward_out_of_road * out_of_road,
-            "pass_car": params.reward_pass_car * (passed_count - state.passed_count),
-            "timeout": params.reward_timeout * timed_out,
-        }
-        terms = {k: jnp.asarray(v, jnp.float32) for k, v in terms.items()}
-        reward = sum(terms.values())
-
-        pose = jnp.stack([traffic.x, traffic.y, traffic.heading], axis=-1)
-        xy = jnp.stack([ego.x, ego.y])
-        new_state = EnvState(
-            road=road,
-            lane_speeds=state.lane_speeds,
-            traffic=traffic,
-            ego=ego,
-            ego_history=jnp.concatenate([state.ego_history[1:], xy[None]], axis=0),
-            traffic_history=jnp.concatenate([pose[None], state.traffic_history[:2]], axis=0),
-            traffic_history_valid=jnp.concatenate(
-                [traffic.valid[None], state.traffic_history_valid[:2]], axis=0
-            ),
-            step=step,
-            time_limit=state.time_limit,
-            start_s=state.start_s,
-            progress_units=units,
-            passed_count=passed_count,
-            speed_sum=state.speed_sum + ego.speed,
-            crashed=crashed,
-            out_of_road=out_of_road,
-            arrived=arrived,
-            done=failed | arrived | timed_out,
-        )
-        # A finished episode stays frozen.
+        # 5. The new state; a finished episode stays frozen and earns nothing.
+        new_state = _advance(state, ego, traffic, events, units, passed)
         frozen = state.done
         new_state = jax.tree_util.tree_map(
             lambda old, new: jnp.where(frozen, old, new), state, new_state
         )
-        reward = jnp.where(frozen, 0.0, reward)
+        reward = jnp.where(frozen, 0.0, sum(terms.values()))
         terms = {k: jnp.where(frozen, 0.0, v) for k, v in terms.items()}
+        # 6. Flags and info of the new state.
         terminated, truncated = self.end_flags(new_state)
         info = {
             "reward_terms": terms,
@@ -330,7 +298,11 @@ class HighwayEnv:
     def timed_out(self, state: EnvState) -> jax.Array:
         """Whether the episode hit its time limit without another ending, ()."""
         terminal = state.crashed | state.out_of_road | state.arrived
-        return (state.step >= state.time_limit) & ~terminal
+        return events_lib.time_limit_reached(state.step, state.time_limit, terminal)
+
+    def scene(self, state: EnvState) -> EnvState:
+        """The highway scene of ``state``: the state itself."""
+        return state
 
     def end_flags(self, state: EnvState) -> tuple[jax.Array, jax.Array]:
         """``(terminated, truncated)`` of ``state`` (the time limit truncates unless configured)."""
@@ -377,6 +349,45 @@ class HighwayEnv:
         if mode == "bev":
             return bev
         return {"vector": vector_observation(self.config, state), "bev": bev}
+
+
+def _advance(
+    state: EnvState,
+    ego: Ego,
+    traffic: Traffic,
+    events: events_lib.Events,
+    units: jax.Array,
+    passed: jax.Array,
+) -> EnvState:
+    """The state after one step: new ego and traffic, histories shifted, counters and flags.
+
+    Args:
+        state: the state before the step.
+        ego: the moved ego.
+        traffic: the moved traffic, passed-cars flags updated.
+        events: the step's events.
+        units: () int32 completed progress units.
+        passed: () int32 vehicles counted as passed.
+    """
+    pose = jnp.stack([traffic.x, traffic.y, traffic.heading], axis=-1)
+    xy = jnp.stack([ego.x, ego.y])
+    return state.replace(
+        traffic=traffic,
+        ego=ego,
+        ego_history=jnp.concatenate([state.ego_history[1:], xy[None]], axis=0),
+        traffic_history=jnp.concatenate([pose[None], state.traffic_history[:2]], axis=0),
+        traffic_history_valid=jnp.concatenate(
+            [traffic.valid[None], state.traffic_history_valid[:2]], axis=0
+        ),
+        step=state.step + 1,
+        progress_units=units,
+        passed_count=passed,
+        speed_sum=state.speed_sum + ego.speed,
+        crashed=events.crashed,
+        out_of_road=events.out_of_road,
+        arrived=events.arrived,
+        done=events.done,
+    )
 
 
 def vector_observation(config: HighwayConfig, state: EnvState) -> jax.Array:

@@ -1,5 +1,6 @@
 """The skill-space environment: execution, reward sums, early termination, horizons."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +8,7 @@ import pytest
 
 import envs
 from asap_jax.skill_env import SkillEnv
+from tests.envs.test_contract import assert_follows_scene_contract
 
 SMALL = dict(num_blocks=1, max_vehicles=40)
 
@@ -127,3 +129,41 @@ def test_skill_env_passes_the_gymnasium_checker():
     assert info["trajectory"].shape == (10, 2)
     frame = env.render()
     assert frame.ndim == 3 and frame.shape[-1] == 3
+
+
+def test_skill_env_is_a_wrapper_that_follows_the_scene_contract(base):
+    env, params = base
+    senv = SkillEnv(env, skill="paper", horizon=5)
+    assert isinstance(senv, envs.Wrapper) and senv.unwrapped is env
+    assert_follows_scene_contract(senv)
+    assert_follows_scene_contract(envs.AutoResetWrapper(senv))
+    assert senv.config is env.config and senv.action_size == 4
+    assert senv.observation_shape == env.observation_shape
+    assert senv.observation_dtype == env.observation_dtype
+    state = jax.jit(senv.reset_state)(jax.random.PRNGKey(0), params)
+    assert senv.scene(state) is state and envs.AutoResetWrapper(senv).scene(state) is state
+    chex.assert_trees_all_equal(senv.default_params(), params)
+    # Identity semantics, as every wrapper: jitted programs take it as a static argument.
+    twin = SkillEnv(env, skill="paper", horizon=5)
+    assert senv == senv and senv != twin and hash(senv) == object.__hash__(senv)
+
+
+def test_skill_env_entry_points_check_the_action_and_the_key(base):
+    env, params = base
+    senv = SkillEnv(env, skill="reference", horizon=5)
+    state = jax.eval_shape(senv.reset_state, jax.random.PRNGKey(0), params)
+    key, two_keys = jax.random.PRNGKey(1), jax.random.split(jax.random.PRNGKey(1))
+    layout = r"shape \(3,\) \[lateral offset, yaw, end speed\]"
+    with pytest.raises(ValueError, match=layout + r".*got shape \(4,\)"):
+        jax.eval_shape(senv.step, key, state, jnp.zeros(4), params)
+    with pytest.raises(ValueError, match=r"float array of " + layout):
+        jax.eval_shape(senv.step, key, state, jnp.zeros(3, jnp.int32), params)
+    with pytest.raises(ValueError, match=r"SkillEnv\('reference'\).step: key must be one PRNG"):
+        jax.eval_shape(senv.step, two_keys, state, jnp.zeros(3), params)
+    with pytest.raises(ValueError, match=r"SkillEnv.reset: key must be one PRNG key"):
+        jax.eval_shape(senv.reset, two_keys, params)
+    batch = jax.tree_util.tree_map(lambda x: jnp.zeros((2, *x.shape), x.dtype), state)
+    out = jax.eval_shape(
+        envs.VmapWrapper(senv).step, jax.random.split(key), batch, jnp.zeros((2, 3)), params
+    )
+    chex.assert_shape(out[2], (2,))

@@ -61,12 +61,6 @@ def make_toy(gain: float = 0.5):
     return env, {"gain": jnp.float32(gain)}
 
 
-@struct.dataclass
-class WrappingState:
-    inner: envs.EnvState
-    skill_step: jax.Array
-
-
 def test_spaces_follow_the_wrapped_env():
     gym_env = FunctionalGymEnv(*make_toy())
     assert gym_env.action_space == gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -154,16 +148,6 @@ def test_register_env_is_generic_and_passes_kwargs_to_the_factory():
     obs1 = gym_env.step(np.ones(2, np.float32))[0]
     np.testing.assert_allclose(obs1[:2], obs0[:2], atol=0.05)  # gain 0: only the 0.01 m noise
     assert gymnasium.make("asap_jax_test/Toy-v0", gain=1.0).unwrapped.params["gain"] == 1.0
-
-
-def test_scene_lookup_finds_a_nested_env_state():
-    env, params = envs.make("highway", observation="vector")
-    state = jax.jit(env.reset_state)(jax.random.PRNGKey(0), params)
-    assert gym_adapter._scene_of(state) is state
-    wrapped = WrappingState(inner=state, skill_step=jnp.int32(0))
-    assert gym_adapter._scene_of(wrapped) is state
-    with pytest.raises(TypeError, match="EnvState"):
-        gym_adapter._scene_of(ToyState(pos=jnp.zeros(2), t=jnp.int32(0)))
 
 
 def test_rgb_rendering_needs_a_highway_env():

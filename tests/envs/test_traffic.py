@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs import neighbours as search
 from envs import traffic
 from envs.highway.config import default_params
 
@@ -60,8 +61,8 @@ def test_mobil_politeness_weighs_the_followers():
 
 def _links(s, present, lane, num_lanes=2):
     occupied = (lane[:, None] == jnp.arange(num_lanes)[None, :]) & present[:, None]
-    order, rank = traffic.sort_by_position(s, present)
-    return traffic.lane_links(order, rank, occupied)
+    order, rank = search.sort_by_position(s, present)
+    return search.lane_links(order, rank, occupied)
 
 
 def test_neighbours_finds_nearest_leader_and_follower_per_lane():
@@ -69,13 +70,13 @@ def test_neighbours_finds_nearest_leader_and_follower_per_lane():
     length = jnp.full((4,), 4.0)
     present = jnp.ones((4,), bool)
     lane = jnp.array([0, 0, 0, 1])
-    nb = traffic.neighbours(_links(s, present, lane), s, length, lane)
+    nb = search.neighbours(_links(s, present, lane), s, length, lane)
     np.testing.assert_array_equal(nb.leader, [1, 2, -1, -1])
     np.testing.assert_array_equal(nb.follower, [-1, 0, 1, -1])
     np.testing.assert_allclose(nb.leader_gap[:2], [6.0, 16.0])
     np.testing.assert_allclose(nb.follower_gap[1:3], [6.0, 16.0])
     # Looking into the other lane: vehicle 3 (s = 15) leads 0 and 1 and follows nobody there.
-    other = traffic.neighbours(_links(s, present, lane), s, length, jnp.array([1, 1, 1, 0]))
+    other = search.neighbours(_links(s, present, lane), s, length, jnp.array([1, 1, 1, 0]))
     np.testing.assert_array_equal(other.leader, [3, 3, -1, 2])
     np.testing.assert_array_equal(other.follower, [-1, -1, 3, 1])
 
@@ -85,7 +86,7 @@ def test_neighbours_ignore_absent_vehicles():
     length = jnp.full((3,), 4.0)
     present = jnp.array([True, False, True])
     lane = jnp.zeros((3,), jnp.int32)
-    nb = traffic.neighbours(_links(s, present, lane), s, length, lane)
+    nb = search.neighbours(_links(s, present, lane), s, length, lane)
     assert int(nb.leader[0]) == 2 and int(nb.follower[2]) == 0
 
 
@@ -97,7 +98,7 @@ def test_neighbours_agree_with_a_brute_force_search():
     lane = jnp.asarray(rng.integers(0, num_lanes, m), jnp.int32)
     query = jnp.asarray(rng.integers(0, num_lanes, m), jnp.int32)
     length = jnp.full((m,), 4.0)
-    nb = traffic.neighbours(_links(s, present, lane, num_lanes), s, length, query)
+    nb = search.neighbours(_links(s, present, lane, num_lanes), s, length, query)
     s_np, p_np, l_np = np.asarray(s), np.asarray(present), np.asarray(lane)
     for i in range(m):
         if not p_np[i]:

@@ -9,7 +9,7 @@ import pytest
 
 import envs
 from benchmarks.fuzz_traffic import make_chunk, zero_totals
-from envs import traffic
+from envs import spawn, traffic
 from envs.highway.config import HighwayConfig, default_params
 from envs.highway.state import Traffic
 from envs.invariants import scene_violations
@@ -77,7 +77,7 @@ def test_no_vehicle_brakes_at_the_limit_on_its_first_step(env_params):
 
 
 def _spacing_loop(occupied, slot_s, length, lane_speed, s0, headway):
-    """NumPy reference of ``traffic.spawn_spacing``, one vehicle at a time."""
+    """NumPy reference of ``spawn.spawn_spacing``, one vehicle at a time."""
     s_out, v_out = np.array(slot_s, float), np.zeros_like(slot_s, float)
     for r in range(occupied.shape[0]):
         idx = np.flatnonzero(occupied[r])
@@ -98,7 +98,7 @@ def test_spawn_spacing_matches_a_sequential_loop():
     slot_s = np.tile(15.0 + 10.0 * np.arange(k), (lanes, 1))
     length = rng.choice([4.25, 4.4, 4.5, 5.8], size=(lanes, k))
     lane_speed = rng.uniform(3.0, 5.0, size=(lanes,))
-    s, v = traffic.spawn_spacing(
+    s, v = spawn.spawn_spacing(
         jnp.asarray(occupied),
         jnp.asarray(slot_s, jnp.float32),
         jnp.asarray(length, jnp.float32),
