@@ -1,37 +1,99 @@
 """Evaluate a trained ASAP-RL agent on fresh seeds: ``python -m experiments.evaluate --run DIR``.
 
-Reads the run's ``config.json`` and the newest checkpoint of its final SAC stage, runs
-``--episodes`` held-out episodes per seed with the deterministic policy (tanh of the mean) and
-prints the five metrics; ``--out`` writes them as JSON and ``--gif`` draws one episode.
+Reads the run's ``config.json``, loads the actors of its final SAC stage (by default from the
+newest checkpoint that loads; ``--source final`` takes the stage's final artifact, ``--policy``
+an exported policy directory), runs ``--episodes`` held-out episodes per seed with the
+deterministic policy (tanh of the mean) and prints the five metrics. ``--out`` writes them as
+JSON, ``--gif`` draws one episode and ``--export`` writes each seed's actor as a policy
+directory (``asap_jax.policy.load_policy`` rebuilds it from disk alone). Only the actor is
+built and read: no trainer, critic, optimiser or replay state.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Any, Literal
 
 import jax
 import numpy as np
+import tyro
 
 from asap_jax import checkpoint as ckpt
+from asap_jax import files
+from asap_jax.agents.sac import make_sac
 from asap_jax.files import FileValidationError, read_json
-from asap_jax.train import TrainConfig, make_train
+from asap_jax.policy import Policy, actor_template, load_policy, make_policy, save_policy
+from asap_jax.skill_env import SkillEnv
+from asap_jax.train import TrainConfig
 from experiments.pipeline import (
     SUMMARY_NAMES,
-    build_context,
     evaluate_episodes,
-    policy,
     record_episode,
     summarise,
     write_json,
 )
 from experiments.presets import PRESETS, PipelineConfig, preset
 
+# Names of a stage's final actors (``experiments.pipeline.stage_rl``): an orbax parameter
+# directory (``asap_jax.checkpoint.save_params``) or a flax msgpack file.
+FINAL_ARTIFACTS = ("final_params", "final.msgpack")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateArgs:
+    """Evaluate a trained ASAP-RL agent on fresh seeds.
+
+    Attributes:
+        run: run directory of experiments.highway (holds config.json).
+        stage: training stage folder to evaluate.
+        source: where the stage's actors come from: "checkpoint" (its newest checkpoint that
+            loads) or "final" (the artifact of the finished stage).
+        policy: evaluate this exported policy directory instead of the stage's actors.
+        episodes: episodes per seed.
+        seed: evaluation seed (fresh episodes).
+        out: write the results as JSON here.
+        gif: draw one episode into this GIF.
+        export: write each evaluated actor as a policy directory ``<export>/seed_<i>``.
+    """
+
+    run: Path
+    stage: str = "asap_rl"
+    source: Literal["checkpoint", "final"] = "checkpoint"
+    policy: Path | None = None
+    episodes: int = 100
+    seed: int = 12345
+    out: Path | None = None
+    gif: Path | None = None
+    export: Path | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.episodes, int) or self.episodes < 1:
+            raise ValueError(f"--episodes must be an integer >= 1, got {self.episodes}.")
+        if not isinstance(self.seed, int) or not 0 <= self.seed < 2**31:
+            raise ValueError(f"--seed must be an integer in [0, 2**31 - 1], got {self.seed}.")
+
+
+def _rebuild(current: Any, value: Any) -> Any:
+    """``value`` as read from JSON, rebuilt like ``current`` (nested dataclasses, tuples)."""
+    if dataclasses.is_dataclass(current) and isinstance(value, dict):
+        return type(current)(
+            **{k: _rebuild(getattr(current, k, None), v) for k, v in value.items()}
+        )
+    if isinstance(value, list):
+        return tuple(_rebuild(None, v) for v in value)
+    return value
+
 
 def load_config(run_dir: Path) -> PipelineConfig:
-    """The pipeline configuration a run was made with."""
+    """The pipeline configuration a run was made with (its ``config.json``).
+
+    Raises:
+        FileNotFoundError: ``run_dir`` has no ``config.json``.
+        FileValidationError: it names no known preset.
+        TypeError, ValueError: its settings do not build a ``PipelineConfig``.
+    """
     path = run_dir / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} has no config.json: is it an experiments.highway run?")
@@ -41,88 +103,112 @@ def load_config(run_dir: Path) -> PipelineConfig:
     base = preset(saved["preset"])
     changes = {}
     for f in dataclasses.fields(base):
-        value = saved.get(f.name, getattr(base, f.name))
         current = getattr(base, f.name)
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
-            kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
-            value = type(current)(**kwargs)
-        elif f.name == "expert_train" and isinstance(value, dict):
-            value = TrainConfig(**value)
-        changes[f.name] = value
+        if f.name == "expert_train" and isinstance(saved.get(f.name), dict):
+            current = TrainConfig()  # None in the preset
+        changes[f.name] = _rebuild(current, saved[f.name]) if f.name in saved else current
     return base.replace(**changes)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__)
-    p.add_argument("--run", required=True, help="run directory of experiments.highway")
-    p.add_argument("--stage", default="asap_rl", help="training stage folder to evaluate")
-    p.add_argument("--episodes", type=int, default=100, help="episodes per seed")
-    p.add_argument("--seed", type=int, default=12345, help="evaluation seed (fresh episodes)")
-    p.add_argument("--out", default=None, help="write the results as JSON here")
-    p.add_argument("--gif", default=None, help="draw one episode into this GIF")
-    args = p.parse_args(argv)
-    if args.episodes < 1:
-        p.error(f"--episodes must be an integer >= 1, got {args.episodes}.")
-    if not 0 <= args.seed < 2**31:
-        p.error(f"--seed must be an integer in [0, 2**31 - 1], got {args.seed}.")
-    run_dir = Path(args.run)
-    try:
-        cfg = load_config(run_dir)
-        latest = ckpt.latest_checkpoint(run_dir / args.stage / "checkpoints")
-        if latest is None:
-            raise FileNotFoundError(f"{run_dir / args.stage} holds no checkpoint to evaluate.")
-        ctx = build_context(
-            cfg,
-            run_dir / ".evaluate",
-            resume=True,
-            progress=False,
-            log=lambda *_: None,
-            check_memory=False,  # no training stage runs here
+def load_policies(args: EvaluateArgs, cfg: PipelineConfig, sac: Any) -> tuple[list[Policy], str]:
+    """The policies to evaluate (one per seed, or the exported one) and where they came from.
+
+    Raises:
+        FileNotFoundError: the stage has no checkpoint or final artifact.
+        FileValidationError: what is there does not load or does not fit this run's agent.
+    """
+    if args.policy is not None:
+        policy = load_policy(args.policy)
+        if (policy.obs_spec.shape, policy.obs_spec.dtype, policy.action_size) != (
+            sac.obs_shape,
+            np.dtype(sac.obs_dtype),
+            sac.action_size,
+        ):
+            raise FileValidationError(
+                f"{args.policy} acts on observations {policy.obs_spec} with "
+                f"{policy.action_size} actions; the run's environment gives {sac.obs_shape} "
+                f"{np.dtype(sac.obs_dtype)} and takes {sac.action_size}."
+            )
+        return [policy], str(args.policy)
+    stage_dir = args.run / args.stage
+    template = actor_template(sac, cfg.num_seeds)
+    what = f"{args.stage} actor networks"
+    if args.source == "checkpoint":
+        if ckpt.latest_checkpoint(stage_dir / "checkpoints") is None:
+            raise FileNotFoundError(f"{stage_dir} holds no checkpoint to evaluate.")
+        # The newest checkpoint that loads (a corrupt newest one is reported and skipped).
+        actors, _, path, _ = ckpt.restore_latest(
+            stage_dir / "checkpoints", template, part=("agent", "actor_params")
         )
+    else:
+        found = [stage_dir / name for name in FINAL_ARTIFACTS if (stage_dir / name).exists()]
+        if not found:
+            raise FileNotFoundError(f"{stage_dir} holds no final actors ({FINAL_ARTIFACTS}).")
+        path = found[0]
+        if path.is_dir():
+            actors = ckpt.load_params(path, template, what=what)
+        else:
+            actors = files.load_params(path, template, what=what)
+    policies = [
+        make_policy(sac, jax.tree.map(lambda x, s=s: np.asarray(x)[s], actors), {"seed": s})
+        for s in range(cfg.num_seeds)
+    ]
+    return policies, str(path.relative_to(args.run))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(
+        EvaluateArgs, args=argv, prog="python -m experiments.evaluate", description=__doc__
+    )
+    try:
+        cfg = load_config(args.run)
+        env, env_params = cfg.make_env()
+        skill_env = SkillEnv(env, skill=cfg.skill, horizon=cfg.horizon)
+        sac = make_sac(
+            cfg.sac, tuple(env.observation_shape), env.observation_dtype, skill_env.action_size
+        )
+        policies, source = load_policies(args, cfg, sac)
     except (FileNotFoundError, ValueError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    trainer = make_train(cfg.train, ctx.train_env, ctx.env_params, ctx.sac, num_seeds=cfg.num_seeds)
-    keys = jax.numpy.stack([jax.random.key(i) for i in range(cfg.num_seeds)])
-    template = jax.vmap(trainer.init)(keys)
-    try:
-        # The newest checkpoint that loads (a corrupt newest one is reported and skipped).
-        state, _, latest, _ = ckpt.restore_latest(latest.parent, template)
-    except ckpt.CheckpointError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    actor = state.agent.actor_params
-    per_seed = []
-    for s in range(cfg.num_seeds):
-        params = jax.tree_util.tree_map(lambda x, s=s: np.asarray(x)[s], actor)
-        per_seed.append(
-            evaluate_episodes(
-                ctx.skill_env,
-                ctx.env_params,
-                ctx.sac.act,
-                params,
-                jax.random.fold_in(jax.random.PRNGKey(args.seed), s),
-                args.episodes,
-                cfg.eval_max_decisions,
-            )
+    per_seed = [
+        evaluate_episodes(
+            skill_env,
+            env_params,
+            policy.apply,
+            policy.params,
+            jax.random.fold_in(jax.random.PRNGKey(args.seed), s),
+            args.episodes,
+            cfg.eval_max_decisions,
         )
+        for s, policy in enumerate(policies)
+    ]
     summary = summarise(per_seed)
     summary.update(
-        run=str(run_dir), checkpoint=latest.name, episodes_per_seed=args.episodes, seed=args.seed
+        run=str(args.run), source=source, episodes_per_seed=args.episodes, seed=args.seed
     )
     for name in SUMMARY_NAMES.values():
         m = summary["metrics"][name]
         print(f"{name:>24}: {m['mean']:8.3f} ± {m['std']:.3f}")
     if args.out:
-        write_json(Path(args.out), summary)
+        write_json(args.out, summary)
+    if args.export:
+        for s, policy in enumerate(policies):
+            save_policy(
+                args.export / f"seed_{s}",
+                policy.params,
+                policy.config,
+                policy.obs_spec,
+                policy.action_size,
+                {"run": str(args.run), "source": source, "seed": s},
+            )
     if args.gif:
         from envs.render import write_episode_gif
 
-        params = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], actor)
         frames = record_episode(
-            ctx.skill_env,
-            ctx.env_params,
-            policy(ctx.sac, params, True),
+            skill_env,
+            env_params,
+            lambda obs, key: policies[0].act(obs, key, True),
             jax.random.PRNGKey(args.seed + 1),
             cfg.eval_max_decisions,
         )

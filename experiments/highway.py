@@ -5,17 +5,26 @@ Stages: (1) expert demonstrations in control space, (2) skill recovery of every 
 both pretrained networks, (6) held-out evaluation with ``summary.json``, learning curves and a
 GIF. Every stage caches its artifact in ``--run-dir``; a rerun with ``--resume`` skips finished
 stages and continues an interrupted one (Ctrl-C saves a checkpoint first and exits with 130).
+
+Every setting of ``experiments.presets.PipelineConfig`` is a flag (``--train.batch-size``,
+``--sac.actor-lr``, ``--env.bev.size-px``, ``--env-params.idm-accel-max``, ...); ``--preset``
+picks the values the others start from (and that ``--help`` shows).
 """
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import dataclasses
+import io
 import sys
 import time
+from collections.abc import Iterator, Sequence
+from typing import Annotated
 
 import jax
+import tyro
 
+import envs
 from asap_jax.files import FileValidationError
 from envs.validation import NonFiniteLossError
 from experiments.pipeline import (
@@ -25,7 +34,43 @@ from experiments.pipeline import (
     interruption_message,
     run_pipeline,
 )
-from experiments.presets import PRESETS, preset
+from experiments.presets import PRESETS, EnvParamsOverrides, PipelineConfig, preset, resolve
+
+# Flags of earlier versions, each the same as the flag it names.
+FLAG_ALIASES = {
+    "--critic-updates": "--critic-pretrain-updates",
+    "--pretrain-epochs": "--actor-pretrain.epochs",
+    "--entropy-weight": "--actor-pretrain.entropy-weight",
+    "--rl-chunks": "--train.num-chunks",
+    "--observation": "--env.observation",
+    "--bev-size": "--env.bev.size-px",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class HighwayCommand:
+    """Run the ASAP-RL pipeline on the highway (paper Algorithm 1).
+
+    Attributes:
+        run_dir: output folder.
+        resume: continue the run in --run-dir: finished stages are skipped.
+        progress: progress bars.
+        num_envs: parallel environments of both SAC stages that collect experience (sets
+            --critic-train.num-envs and --train.num-envs).
+        config: every setting of the pipeline.
+    """
+
+    run_dir: Annotated[
+        str | None, tyro.conf.arg(help_behavior_hint="(default: runs/highway-<preset>)")
+    ] = None
+    resume: bool = False
+    progress: bool = True
+    num_envs: Annotated[
+        int | None, tyro.conf.arg(help_behavior_hint="(default: each stage's own)")
+    ] = None
+    config: Annotated[PipelineConfig, tyro.conf.arg(name="")] = dataclasses.field(
+        default_factory=PipelineConfig
+    )
 
 
 def default_preset() -> str:
@@ -33,118 +78,116 @@ def default_preset() -> str:
     return "cpu" if jax.default_backend() == "cpu" else "paper"
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.highway",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    p.add_argument(
-        "--preset",
-        choices=PRESETS,
-        default=None,
-        help="settings bundle: smoke (seconds, for tests), cpu (default without an "
-        "accelerator), paper (200x200x5 BEV and paper networks, for a GPU)",
-    )
-    p.add_argument("--run-dir", default=None, help="output folder (default: runs/highway-<preset>)")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the run in --run-dir: finished stages are skipped",
-    )
-    p.add_argument("--seed", type=int, default=None, help="base seed")
-    p.add_argument(
-        "--num-seeds",
-        type=int,
-        default=None,
-        help="seeds of the final SAC stage, trained together in one vmap",
-    )
-    p.add_argument(
-        "--expert",
-        choices=("rule", "rl"),
-        default=None,
-        help="rule: rule-based driver; rl: skill SAC without priors (paper)",
-    )
-    p.add_argument(
-        "--skill",
-        choices=("paper", "reference"),
-        default=None,
-        help="skill semantics: paper (4 parameters) or the released code's (3)",
-    )
-    p.add_argument("--horizon", type=int, default=None, help="simulation steps per skill")
-    p.add_argument("--demo-episodes", type=int, default=None, help="expert episodes")
-    p.add_argument(
-        "--critic-updates",
-        type=int,
-        default=None,
-        help="critic pretraining updates with the actor frozen",
-    )
-    p.add_argument("--pretrain-epochs", type=int, default=None, help="actor pretraining epochs")
-    p.add_argument(
-        "--entropy-weight",
-        type=float,
-        default=None,
-        help="beta of the actor pretraining objective (paper Eq. 2)",
-    )
-    p.add_argument(
-        "--rl-chunks",
-        type=int,
-        default=None,
-        help="chunks of the final SAC stage (each: iterations_per_chunk iterations)",
-    )
-    p.add_argument("--num-envs", type=int, default=None, help="parallel environments (SAC)")
-    p.add_argument(
-        "--eval-episodes", type=int, default=None, help="held-out evaluation episodes per seed"
-    )
-    p.add_argument(
-        "--observation",
-        choices=("vector", "bev"),
-        default=None,
-        help="observation of the agents (bev: the paper's 5-channel raster)",
-    )
-    p.add_argument("--bev-size", type=int, default=None, help="BEV side in pixels")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    return p.parse_args(argv)
+def chosen_preset(argv: Sequence[str]) -> str:
+    """The preset named by ``--preset`` in ``argv`` (the last one), else ``default_preset()``.
+
+    An unknown name gives the default preset here; the parser then refuses it.
+    """
+    name = None
+    for i, arg in enumerate(argv):
+        if arg == "--preset" and i + 1 < len(argv):
+            name = argv[i + 1]
+        elif arg.startswith("--preset="):
+            name = arg.removeprefix("--preset=")
+    return name if name in PRESETS else default_preset()
 
 
-def config_from_args(args: argparse.Namespace):
-    cfg = preset(args.preset or default_preset())
-    changes = {}
-    for arg, field in (
-        ("seed", "seed"),
-        ("num_seeds", "num_seeds"),
-        ("expert", "expert"),
-        ("skill", "skill"),
-        ("horizon", "horizon"),
-        ("demo_episodes", "demo_episodes"),
-        ("eval_episodes", "eval_episodes"),
-        ("critic_updates", "critic_pretrain_updates"),
-    ):
-        if getattr(args, arg) is not None:
-            changes[field] = getattr(args, arg)
-    if args.pretrain_epochs is not None or args.entropy_weight is not None:
-        pre = cfg.actor_pretrain
-        if args.pretrain_epochs is not None:
-            pre = dataclasses.replace(pre, epochs=args.pretrain_epochs)
-        if args.entropy_weight is not None:
-            pre = dataclasses.replace(pre, entropy_weight=args.entropy_weight)
-        changes["actor_pretrain"] = pre
-    train = cfg.train
-    if args.rl_chunks is not None:
-        train = dataclasses.replace(train, num_chunks=args.rl_chunks)
-    if args.num_envs is not None:
-        train = dataclasses.replace(train, num_envs=args.num_envs)
-        changes["critic_train"] = dataclasses.replace(cfg.critic_train, num_envs=args.num_envs)
-    changes["train"] = train
-    env = dict(cfg.env)
-    if args.observation is not None:
-        env["observation"] = args.observation
-    if args.bev_size is not None:
-        env["bev"] = {"size_px": args.bev_size}
-    if env.get("observation") == "bev" and cfg.sac.architecture == "mlp":
-        changes["sac"] = dataclasses.replace(cfg.sac, architecture="light")
-    changes["env"] = env
-    return cfg.replace(**changes)
+def expand_aliases(argv: Sequence[str]) -> list[str]:
+    """``argv`` with the flags of ``FLAG_ALIASES`` replaced by the flags they stand for."""
+    out = []
+    for arg in argv:
+        flag, eq, value = arg.partition("=")
+        out.append(FLAG_ALIASES.get(flag, flag) + eq + value)
+    return out
+
+
+def _filled(overrides: EnvParamsOverrides) -> EnvParamsOverrides:
+    """Every field set: the ``EnvParams`` default where ``overrides`` has None."""
+    defaults = envs.EnvParams()
+    return EnvParamsOverrides(
+        **{
+            f.name: getattr(defaults, f.name) if v is None else v
+            for f in dataclasses.fields(overrides)
+            for v in [getattr(overrides, f.name)]
+        }
+    )
+
+
+def _unfilled(overrides: EnvParamsOverrides) -> EnvParamsOverrides:
+    """None wherever ``overrides`` holds the ``EnvParams`` default."""
+    defaults = envs.EnvParams()
+    return EnvParamsOverrides(
+        **{
+            f.name: None if v == getattr(defaults, f.name) else v
+            for f in dataclasses.fields(overrides)
+            for v in [getattr(overrides, f.name)]
+        }
+    )
+
+
+@contextlib.contextmanager
+def _setting_errors_raised() -> Iterator[None]:
+    """Turn the parser's exit on an invalid setting into the ``ValueError`` that the setting's
+    config raised (its message names the field and the value); other parser exits, e.g.
+    an unknown flag, print their message and exit as usual."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            yield
+    except SystemExit as exit_:
+        cause = exit_.__context__
+        while cause is not None and not isinstance(cause, ValueError):
+            cause = cause.__cause__ or cause.__context__
+        if cause is not None:
+            raise cause from None
+        sys.stderr.write(captured.getvalue())
+        raise
+    sys.stderr.write(captured.getvalue())
+
+
+def parse_args(argv: Sequence[str] | None = None) -> HighwayCommand:
+    """The command line as a ``HighwayCommand``; its defaults are those of ``--preset``.
+
+    Raises:
+        SystemExit: ``--help``, or a malformed command line (unknown flag or choice).
+        ValueError: an invalid setting, named with its value.
+    """
+    argv = expand_aliases(sys.argv[1:] if argv is None else argv)
+    cfg = preset(chosen_preset(argv))
+    default = HighwayCommand(config=cfg.replace(env_params=_filled(cfg.env_params)))
+    with _setting_errors_raised():
+        command = tyro.cli(
+            HighwayCommand,
+            default=default,
+            args=argv,
+            prog="python -m experiments.highway",
+            description=_description(),
+        )
+    config = command.config
+    return dataclasses.replace(
+        command, config=config.replace(env_params=_unfilled(config.env_params))
+    )
+
+
+def _description() -> str:
+    aliases = ", ".join(f"{old} = {new}" for old, new in FLAG_ALIASES.items())
+    return (
+        "ASAP-RL on the highway, end to end (paper Algorithm 1): expert demonstrations, skill "
+        "recovery, actor and critic pretraining, SAC over skills, held-out evaluation. Every "
+        "stage caches its artifact in --run-dir; --resume continues a run. --preset picks the "
+        "defaults of every other flag (--help shows those of the preset given). Short flags: "
+        + aliases
+        + "."
+    )
+
+
+def config_from_args(command: HighwayCommand) -> PipelineConfig:
+    """The pipeline configuration of ``command`` (``presets.resolve`` applied).
+
+    Raises:
+        ValueError: an invalid resulting setting, named with its value.
+    """
+    return resolve(command.config, num_envs=command.num_envs)
 
 
 def print_table(summary: dict) -> None:
@@ -167,20 +210,20 @@ def print_table(summary: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
     try:
-        cfg = config_from_args(args)
+        command = parse_args(argv)
+        cfg = config_from_args(command)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    run_dir = args.run_dir or f"runs/highway-{cfg.preset}"
+    run_dir = command.run_dir or f"runs/highway-{cfg.preset}"
     start = time.perf_counter()
     print(f"asap-jax: {cfg.preset} preset on {jax.default_backend()}, run dir {run_dir}")
     ctx = None
     try:
         # Every start-up check (run dir, settings, memory) comes before config.json is written,
         # so a refused command leaves nothing that blocks the corrected one.
-        ctx = build_context(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
+        ctx = build_context(cfg, run_dir, resume=command.resume, progress=command.progress)
     except (RunDirError, ValueError, MemoryError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from asap_jax.agents.replay import available_memory_bytes, replay_memory_bytes
-from asap_jax.train import replay_item_spec
+from asap_jax.training import replay_item_spec
 from experiments.presets import PipelineConfig
 
 GIB = 2**30
@@ -146,10 +146,9 @@ def stage_needs(
 def pipeline_needs(config: PipelineConfig) -> list[StageNeed]:
     """``stage_needs`` of ``config``, with the shapes taken from its environment (built, not
     run: nothing the stages allocate is allocated here)."""
-    import envs
     from asap_jax.skill_env import SkillEnv
 
-    env, env_params = envs.make("highway", **config.env)
+    env, env_params = config.make_env()
     skill_env = SkillEnv(env, skill=config.skill, horizon=config.horizon)
     return needs_of(config, env, env_params, skill_env.action_size)
 

@@ -1,7 +1,10 @@
 """Presets of the ASAP-RL pipeline (``smoke``, ``cpu``, ``paper``) as plain dataclasses.
 
-``PipelineConfig`` gathers every setting of the pipeline; ``preset(name)`` returns one and the
-command line (``experiments.highway``) overrides single fields. Everything here is static and
+``PipelineConfig`` gathers every setting of the pipeline: the environment's static
+``HighwayConfig`` (shapes, road, observation), overrides of its traced ``EnvParams``
+(``EnvParamsOverrides``) and the agents' configs. ``preset(name)`` returns one: the paper's
+setting is the base and the other two presets replace what they scale down. ``resolve`` applies
+the settings that follow from others (the command line calls it). Everything here is static and
 JSON-able, so it is saved with the run and compared on ``--resume``.
 """
 
@@ -9,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import typing
 from typing import Any, Literal
 
 import envs
@@ -20,7 +24,81 @@ from asap_jax.skills import RecoveryConfig
 from asap_jax.train import TrainConfig
 from envs import validation
 
-PRESETS = ("smoke", "cpu", "paper")
+PresetName = Literal["smoke", "cpu", "paper"]
+PRESETS: tuple[str, ...] = typing.get_args(PresetName)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvParamsOverrides:
+    """Values of the traced ``envs.EnvParams`` that differ from its defaults.
+
+    Every field is ``None`` (keep the ``EnvParams`` default) or a number in SI units. They are
+    checked at construction with ``envs.validate_params``.
+
+    Attributes:
+        idm_accel_max: IDM comfortable acceleration a of the traffic (m/s²).
+        idm_decel_comfort: IDM comfortable deceleration b (m/s²).
+        idm_decel_max: hard braking limit of the traffic (m/s²).
+        idm_min_gap: IDM jam distance s0, bumper to bumper (m).
+        idm_time_headway: IDM time headway T (s).
+        idm_delta: IDM acceleration exponent δ.
+        mobil_politeness: MOBIL politeness p, in [0, 1].
+        mobil_gain_threshold: MOBIL acceleration-gain threshold of a lane change (m/s²).
+        mobil_safe_braking: MOBIL safe braking b_safe imposed on the new follower (m/s²).
+        mobil_period: time between two lane-change decisions of a vehicle (s).
+        lane_change_time: time constant of the lateral approach to the new lane (s).
+        lane_change_max_lateral_speed: largest lateral speed of a lane change (m/s).
+        lane_change_min_length_m: shortest distance constant of a lane change (m).
+        lane_change_max_heading_rad: largest heading off the lane (rad).
+        lane_change_max_curvature: heading change per metre travelled (1/m).
+        lane_speed_mean: mean target speed of a lane's traffic (m/s).
+        lane_speed_spread: half-width of the uniform lane target speed (m/s).
+        traffic_max_speed: speed limit of the traffic (m/s).
+        reward_progress: reward per ``progress_unit_m`` of progress.
+        progress_unit_m: distance of one progress reward (m).
+        reward_destination: reward for reaching the end of the road.
+        reward_crash: reward for a collision.
+        reward_out_of_road: reward for leaving the road.
+        reward_pass_car: reward per car passed.
+        reward_timeout: reward at the time limit.
+    """
+
+    idm_accel_max: float | None = None
+    idm_decel_comfort: float | None = None
+    idm_decel_max: float | None = None
+    idm_min_gap: float | None = None
+    idm_time_headway: float | None = None
+    idm_delta: float | None = None
+    mobil_politeness: float | None = None
+    mobil_gain_threshold: float | None = None
+    mobil_safe_braking: float | None = None
+    mobil_period: float | None = None
+    lane_change_time: float | None = None
+    lane_change_max_lateral_speed: float | None = None
+    lane_change_min_length_m: float | None = None
+    lane_change_max_heading_rad: float | None = None
+    lane_change_max_curvature: float | None = None
+    lane_speed_mean: float | None = None
+    lane_speed_spread: float | None = None
+    traffic_max_speed: float | None = None
+    reward_progress: float | None = None
+    progress_unit_m: float | None = None
+    reward_destination: float | None = None
+    reward_crash: float | None = None
+    reward_out_of_road: float | None = None
+    reward_pass_car: float | None = None
+    reward_timeout: float | None = None
+
+    def __post_init__(self):
+        envs.validate_params(envs.EnvParams().replace(**self.overrides()))
+
+    def overrides(self) -> dict[str, float]:
+        """The fields that are set (not None), as ``envs.make`` keyword arguments."""
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if getattr(self, f.name) is not None
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,38 +106,44 @@ class PipelineConfig:
     """Every setting of the ASAP-RL pipeline (paper Algorithm 1).
 
     Attributes:
-        preset: the preset this config started from.
-        seed: base seed; stage k uses seed + k, the final RL stage seeds seed .. seed + n - 1.
+        preset: the preset the other defaults come from: smoke (seconds per stage, for tests),
+            cpu (vector observations, a 2-core CPU in under an hour), paper (200 x 200 x 5 BEV
+            and the paper's networks, for a GPU).
+        seed: base seed; stage k uses seed + k, and seed i of the final RL stage is
+            seed + 100 + i.
         num_seeds: seeds of the final ASAP-RL stage, trained together in one ``vmap``.
-        env: overrides passed to ``envs.make("highway", ...)`` (road, traffic, observation).
-        skill: skill semantics, ``"paper"`` or ``"reference"``.
+        env: static settings of the highway (road, traffic, observation).
+        env_params: traced parameters of the highway (traffic behaviour, rewards); None keeps
+            the default.
+        skill: skill semantics: paper (4 parameters) or the released code's (3).
         horizon: T, simulation steps per skill.
-        expert: ``"rule"`` (rule-based driver in control space) or ``"rl"`` (a skill-space SAC
-            agent trained without priors, rolled out deterministically, successes kept).
+        expert: rule (rule-based driver in control space) or rl (a skill-space SAC agent
+            trained without priors, rolled out deterministically, successes kept; the paper's).
         demo_episodes: expert episodes rolled out (vmapped).
         demo_max_steps: simulation-step budget per rule-expert episode.
         demo_successful_only: keep only successful episodes (the paper's choice for the RL
             expert).
         rule_expert: settings of the rule-based expert (action perturbation included).
-        expert_train: training budget of the RL expert (``expert="rl"``).
+        expert_train: training budget of the RL expert (``expert="rl"``); without it, ``train``.
         recovery: skill recovery settings.
         recovery_batch: segments per recovery call.
         actor_pretrain: actor pretraining settings.
-        critic_pretrain_updates: critic updates with the pretrained actor frozen (the
+        critic_pretrain_updates: critic pretraining updates with the actor frozen (the
             original: 4000).
         critic_train: collection settings of critic pretraining (its ``num_chunks`` ×
             ``iterations_per_chunk`` × ``updates_per_iteration`` is set from the updates).
         sac: SAC settings of every skill-space learner.
-        train: the ASAP-RL training budget (and of the No-Prior expert if not given).
-        eval_episodes: held-out episodes of the final evaluation (fresh seeds).
+        train: the ASAP-RL training budget (and of the RL expert without ``expert_train``).
+        eval_episodes: held-out evaluation episodes per seed (fresh seeds).
         eval_max_decisions: decision budget per evaluation episode.
         gif_episodes: evaluation episodes drawn as GIFs.
     """
 
-    preset: str = "cpu"
+    preset: PresetName = "cpu"
     seed: int = 0
     num_seeds: int = 1
-    env: dict[str, Any] = dataclasses.field(default_factory=dict)
+    env: envs.HighwayConfig = envs.HighwayConfig()
+    env_params: EnvParamsOverrides = EnvParamsOverrides()
     skill: Literal["paper", "reference"] = "paper"
     horizon: int = 10
     expert: Literal["rule", "rl"] = "rule"
@@ -84,7 +168,6 @@ class PipelineConfig:
         count = functools.partial(validation.check_int, owner)
         validation.check_choice(owner, "preset", self.preset, PRESETS)
         count("seed", self.seed, lo=0, hi=2**31 - 1)
-        validation.check_type(owner, "env", self.env, dict)
         validation.check_choice(owner, "skill", self.skill, ("paper", "reference"))
         validation.check_choice(owner, "expert", self.expert, ("rule", "rl"))
         for name in (
@@ -101,6 +184,8 @@ class PipelineConfig:
         count("gif_episodes", self.gif_episodes, lo=0)
         validation.check_bool(owner, "demo_successful_only", self.demo_successful_only)
         for name, cls in (
+            ("env", envs.HighwayConfig),
+            ("env_params", EnvParamsOverrides),
             ("rule_expert", RuleExpertConfig),
             ("recovery", RecoveryConfig),
             ("actor_pretrain", ActorPretrainConfig),
@@ -121,131 +206,151 @@ class PipelineConfig:
                 f"{owner}.demo_max_steps ({self.demo_max_steps}) must cover at least one skill "
                 f"(horizon = {self.horizon} steps)."
             )
-        # The environment overrides are checked now, before anything is built or written.
-        try:
-            envs.make("highway", **self.env)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"{owner}.env: {err}") from err
 
     def replace(self, **changes: Any) -> PipelineConfig:
         """A copy with ``changes`` (validated again)."""
         return dataclasses.replace(self, **changes)
 
+    def make_env(self) -> tuple[envs.HighwayEnv, envs.EnvParams]:
+        """The control-space environment and its parameters."""
+        return envs.make("highway", config=self.env, **self.env_params.overrides())
+
+    def env_overrides(self) -> dict[str, Any]:
+        """The environment settings that differ from the defaults (``bev`` as a dict of its
+        differing fields), then the traced parameters that are set."""
+        out = _differences(self.env, envs.HighwayConfig())
+        if "bev" in out:
+            out["bev"] = _differences(self.env.bev, envs.BEVConfig())
+        return out | self.env_params.overrides()
+
+
+def _differences(value: Any, default: Any) -> dict[str, Any]:
+    return {
+        f.name: getattr(value, f.name)
+        for f in dataclasses.fields(value)
+        if getattr(value, f.name) != getattr(default, f.name)
+    }
+
+
+def critic_train_like(train: TrainConfig, checkpoint_every_chunks: int = 1) -> TrainConfig:
+    """Critic pretraining's collection settings: ``train``'s environments, batch and replay,
+    no evaluation, a checkpoint every ``checkpoint_every_chunks`` chunks."""
+    return TrainConfig(
+        num_envs=train.num_envs,
+        batch_size=train.batch_size,
+        replay_capacity=train.replay_capacity,
+        min_replay_size=train.min_replay_size,
+        eval_every_chunks=0,
+        checkpoint_every_chunks=checkpoint_every_chunks,
+    )
+
 
 def preset(name: str) -> PipelineConfig:
     """The named preset.
 
-    ``smoke``: seconds per stage, for tests and CI (tiny road, few vehicles, tiny budgets).
+    ``paper``: the paper's setting, meant for a GPU: 200 × 200 × 5 BEV, the paper's networks, the
+    original's 10-block highway, batch 128, 3 seeds. The other presets replace parts of it.
     ``cpu``: the whole pipeline on a 2-core CPU in well under an hour: vector observations and
     an MLP (SAC on the BEV is compute-bound on a CPU: about 1 update/s), a 3-block road (about
     250 m, the first 200 m with dense traffic), the time limit as a terminal (as the original;
     the vector observation carries the remaining time), 512 perturbed rule-expert episodes.
-    ``paper``: the paper's setting, meant for a GPU: 200 × 200 × 5 BEV, the paper's networks, the
-    original's 10-block highway, batch 128, 3 seeds.
+    ``smoke``: seconds per stage, for tests and CI (tiny road, few vehicles, tiny budgets).
     """
-    if name == "smoke":
-        return PipelineConfig(
-            preset="smoke",
-            num_seeds=2,
-            env=dict(num_blocks=0, first_block_m=80.0, spawn_range_m=60.0, max_vehicles=16),
-            demo_episodes=4,
-            demo_max_steps=300,
-            recovery_batch=256,
-            actor_pretrain=ActorPretrainConfig(epochs=3, batch_size=32),
-            critic_pretrain_updates=16,
-            critic_train=TrainConfig(
-                num_envs=2,
-                batch_size=32,
-                replay_capacity=512,
-                min_replay_size=32,
-                eval_every_chunks=0,
-                checkpoint_every_chunks=0,
-            ),
-            sac=SACConfig(hidden_sizes=(32, 32)),
-            train=TrainConfig(
-                num_chunks=2,
-                iterations_per_chunk=8,
-                num_envs=2,
-                updates_per_iteration=2,
-                batch_size=32,
-                replay_capacity=512,
-                min_replay_size=32,
-                eval_every_chunks=1,
-                eval_episodes=2,
-                eval_max_steps=40,
-                checkpoint_every_chunks=1,
-            ),
-            eval_episodes=4,
-            eval_max_decisions=40,
-        )
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}.")
+    paper_train = TrainConfig(
+        num_chunks=50,
+        num_envs=12,
+        rollout_steps=10,
+        updates_per_iteration=10,
+        eval_every_chunks=5,
+        eval_max_steps=300,
+        checkpoint_every_chunks=5,
+    )
+    paper = PipelineConfig(
+        preset="paper",
+        num_seeds=3,
+        env=envs.HighwayConfig(observation="bev"),
+        demo_episodes=256,
+        demo_max_steps=2000,
+        actor_pretrain=ActorPretrainConfig(epochs=300, batch_size=32),
+        critic_train=critic_train_like(paper_train),
+        sac=SACConfig(architecture="paper"),
+        train=paper_train,
+    )
+    if name == "paper":
+        return paper
     if name == "cpu":
-        return PipelineConfig(
+        cpu_train = TrainConfig(
+            num_chunks=30,
+            iterations_per_chunk=250,
+            num_envs=16,
+            updates_per_iteration=4,
+            min_replay_size=256,
+            eval_every_chunks=2,
+            eval_episodes=32,
+            eval_max_steps=150,
+            checkpoint_every_chunks=2,
+        )
+        return paper.replace(
             preset="cpu",
-            num_seeds=3,
-            env=dict(num_blocks=3, timeout_is_terminal=True),
+            env=envs.HighwayConfig(num_blocks=3, timeout_is_terminal=True),
             demo_episodes=512,
-            rule_expert=RuleExpertConfig(noise_std=0.2),
             demo_max_steps=1000,
+            rule_expert=RuleExpertConfig(noise_std=0.2),
             actor_pretrain=ActorPretrainConfig(epochs=60),
-            critic_pretrain_updates=4000,
-            critic_train=TrainConfig(
-                num_envs=16,
-                batch_size=128,
-                replay_capacity=100_000,
-                min_replay_size=256,
-                eval_every_chunks=0,
-                checkpoint_every_chunks=1,
-            ),
-            sac=SACConfig(hidden_sizes=(256, 256)),
-            train=TrainConfig(
-                num_chunks=30,
-                iterations_per_chunk=250,
-                num_envs=16,
-                updates_per_iteration=4,
-                batch_size=128,
-                replay_capacity=100_000,
-                min_replay_size=256,
-                eval_every_chunks=2,
-                eval_episodes=32,
-                eval_max_steps=150,
-                checkpoint_every_chunks=2,
-            ),
-            eval_episodes=100,
+            critic_train=critic_train_like(cpu_train),
+            sac=SACConfig(),
+            train=cpu_train,
             eval_max_decisions=150,
         )
-    if name == "paper":
-        return PipelineConfig(
-            preset="paper",
-            num_seeds=3,
-            env=dict(observation="bev"),
-            demo_episodes=256,
-            demo_max_steps=2000,
-            actor_pretrain=ActorPretrainConfig(epochs=300, batch_size=32),
-            critic_pretrain_updates=4000,
-            critic_train=TrainConfig(
-                num_envs=12,
-                batch_size=128,
-                replay_capacity=100_000,
-                min_replay_size=128,
-                eval_every_chunks=0,
-                checkpoint_every_chunks=1,
-            ),
-            sac=SACConfig(architecture="paper"),
-            train=TrainConfig(
-                num_chunks=50,
-                iterations_per_chunk=100,
-                num_envs=12,
-                rollout_steps=10,
-                updates_per_iteration=10,
-                batch_size=128,
-                replay_capacity=100_000,
-                min_replay_size=128,
-                eval_every_chunks=5,
-                eval_episodes=10,
-                eval_max_steps=300,
-                checkpoint_every_chunks=5,
-            ),
-            eval_episodes=100,
-            eval_max_decisions=300,
-        )
-    raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}.")
+    smoke_train = TrainConfig(
+        num_chunks=2,
+        iterations_per_chunk=8,
+        num_envs=2,
+        updates_per_iteration=2,
+        batch_size=32,
+        replay_capacity=512,
+        min_replay_size=32,
+        eval_episodes=2,
+        eval_max_steps=40,
+        checkpoint_every_chunks=1,
+    )
+    return paper.replace(
+        preset="smoke",
+        num_seeds=2,
+        env=envs.HighwayConfig(
+            num_blocks=0, first_block_m=80.0, spawn_range_m=60.0, max_vehicles=16
+        ),
+        demo_episodes=4,
+        demo_max_steps=300,
+        recovery_batch=256,
+        actor_pretrain=dataclasses.replace(paper.actor_pretrain, epochs=3),
+        critic_pretrain_updates=16,
+        critic_train=critic_train_like(smoke_train, checkpoint_every_chunks=0),
+        sac=SACConfig(hidden_sizes=(32, 32)),
+        train=smoke_train,
+        eval_episodes=4,
+        eval_max_decisions=40,
+    )
+
+
+def resolve(cfg: PipelineConfig, *, num_envs: int | None = None) -> PipelineConfig:
+    """``cfg`` with the settings that follow from others (the command line applies this).
+
+    1. ``num_envs``, when given, is the number of parallel environments of both SAC stages
+       that collect experience: critic pretraining (``critic_train``) and ASAP-RL (``train``).
+    2. The MLP is meant for vector observations: with ``env.observation == "bev"``, a
+       ``sac.architecture`` of ``"mlp"`` becomes ``"light"`` (the small CNN for CPUs); the
+       ``"light"`` and ``"paper"`` CNNs are kept.
+
+    Raises:
+        ValueError: a resulting setting is invalid (e.g. ``num_envs`` < 1), named.
+    """
+    changes: dict[str, Any] = {}
+    if num_envs is not None:
+        changes["train"] = dataclasses.replace(cfg.train, num_envs=num_envs)
+        changes["critic_train"] = dataclasses.replace(cfg.critic_train, num_envs=num_envs)
+    if cfg.env.observation == "bev" and cfg.sac.architecture == "mlp":
+        changes["sac"] = dataclasses.replace(cfg.sac, architecture="light")
+    return cfg.replace(**changes) if changes else cfg

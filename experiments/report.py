@@ -21,12 +21,14 @@ rank, and so on.
 from __future__ import annotations
 
 import dataclasses
-import os
+import io
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from asap_jax.io import write_bytes_atomic
 
 METRIC_TITLES = {
     "return": "episode reward",
@@ -162,9 +164,9 @@ def plot_suite(
     path: Path,
     *,
     horizon: Mapping[str, int],
-    labels: Mapping[str, str],
-    eliminated_at: Mapping[str, int | None],
-    title: str,
+    labels: Mapping[str, str] | None = None,
+    eliminated_at: Mapping[str, int | None] | None = None,
+    title: str | None = None,
 ) -> None:
     """Eval metrics against simulation steps, mean ± std over seeds (paper Figs. 5, 7, 8).
 
@@ -176,10 +178,12 @@ def plot_suite(
             lists for multi-seed runs).
         path: PNG to write.
         horizon: method → simulation steps per decision.
-        labels: method → legend label.
-        eliminated_at: method → eliminating stage or None.
-        title: figure title.
+        labels: method → legend label (default: the method names).
+        eliminated_at: method → eliminating stage or None (default: nobody is eliminated).
+        title: figure title (default: none).
     """
+    labels = labels or {}
+    eliminated_at = eliminated_at or {}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -201,19 +205,21 @@ def plot_suite(
             mean, std = np.nanmean(vals, axis=1), np.nanstd(vals, axis=1)
             dashed = out_stage is not None and STAGE_OF_METRIC[metric] > out_stage
             color = colors[i % len(colors)]
-            ax.plot(steps, mean, "--" if dashed else "-", color=color, label=labels[name])
+            label = labels.get(name, name)
+            ax.plot(steps, mean, "--" if dashed else "-", color=color, label=label)
             ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.15)
     for ax, metric in zip(axes, METRICS, strict=True):
         ax.set_title(f"stage {STAGE_OF_METRIC[metric]}: {METRIC_TITLES[metric]}", fontsize=10)
         ax.set_xlabel("simulation steps per seed")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle(title)
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=100)
     plt.close(fig)
-    os.replace(tmp, path)
+    write_bytes_atomic(path, png.getvalue())
 
 
 # ------------------------------------------------------------------------------------ markdown

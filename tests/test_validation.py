@@ -24,7 +24,7 @@ from asap_jax.train import TrainConfig, check_chunk_metrics
 from envs import validation
 from envs.highway.config import BEVConfig, EnvParams, HighwayConfig, validate_params
 from experiments import highway
-from experiments.presets import preset
+from experiments.presets import EnvParamsOverrides, preset
 
 NAN, INF = float("nan"), float("inf")
 
@@ -153,10 +153,17 @@ def test_every_params_field_has_a_check():
             "40",
         ),
         (
-            lambda: preset("smoke").replace(env={"first_block_m": NAN}),
-            "PipelineConfig.env: HighwayConfig.first_block_m",
+            lambda: preset("smoke").replace(env=preset("smoke").env.replace(first_block_m=NAN)),
+            "HighwayConfig.first_block_m",
             "nan",
         ),
+        (
+            lambda: preset("smoke").replace(env={"first_block_m": 80.0}),
+            "PipelineConfig.env",
+            "{'first_block_m': 80.0} (dict)",
+        ),
+        (lambda: EnvParamsOverrides(idm_accel_max=NAN), "EnvParams.idm_accel_max", "nan"),
+        (lambda: EnvParamsOverrides(mobil_politeness=2.0), "EnvParams.mobil_politeness", "2.0"),
     ],
 )
 def test_agent_skill_and_pipeline_settings_name_the_field_and_the_value(make, field, value):
@@ -177,12 +184,15 @@ def test_agent_skill_and_pipeline_settings_name_the_field_and_the_value(make, fi
         (["--num-envs", "-2"], "TrainConfig.num_envs", "-2"),
         (["--demo-episodes", "0"], "PipelineConfig.demo_episodes", "0"),
         (["--rl-chunks", "0"], "TrainConfig.num_chunks", "0"),
+        (["--train.batch-size", "0"], "TrainConfig.batch_size", "0"),
+        (["--env.first-block-m", "nan"], "HighwayConfig.first_block_m", "nan"),
+        (["--env-params.idm-accel-max", "-1"], "EnvParams.idm_accel_max", "-1.0"),
+        (["--sac.gamma", "nan"], "SACConfig.gamma", "nan"),
     ],
 )
 def test_cli_values_are_refused_while_parsing(argv, field, value):
-    args = highway.parse_args(["--preset", "smoke", *argv])
     with pytest.raises(ValueError, match=_named(field, value)):
-        highway.config_from_args(args)
+        highway.config_from_args(highway.parse_args(["--preset", "smoke", *argv]))
 
 
 def test_cli_error_is_one_line_and_nothing_is_written(tmp_path, capsys):

@@ -7,7 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import compare, report
+from experiments import compare, report, suites
+from experiments.pipeline import RunDirError
 from experiments.presets import preset
 
 
@@ -86,24 +87,34 @@ def test_ranking_rejects_missing_metrics_and_non_finite_values():
 
 def test_bad_suite_and_budget_names_give_clear_errors(capsys):
     with pytest.raises(ValueError, match=r"unknown suite 'big'.*main"):
-        compare.suite_methods("big")
+        suites.suite_methods("big")
     with pytest.raises(ValueError, match=r"unknown budget 'huge'.*smoke"):
-        compare.budget("huge")
+        suites.budget("huge")
     with pytest.raises(SystemExit) as err:
         compare.parse_args(["--suite", "main", "--budget", "huge"])
     assert err.value.code == 2
-    assert "invalid choice: 'huge'" in capsys.readouterr().err
+    assert "invalid choice 'huge'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", compare.BUDGETS)
+def test_the_command_line_keeps_its_flags():
+    args = compare.parse_args(
+        ["--suite", "priors", "--budget", "cpu", "--out-dir", "o", "--resume", "--no-progress"]
+    )
+    assert (args.suite, args.budget, args.out_dir) == ("priors", "cpu", "o")
+    assert args.resume and not args.progress and args.analysis is None
+    args = compare.parse_args(["--suite", "main", "--budget", "smoke", "--analysis", "a.md"])
+    assert args.analysis == "a.md" and not args.resume and args.progress
+
+
+@pytest.mark.parametrize("name", suites.BUDGETS)
 def test_every_method_gets_the_same_simulation_steps_and_updates_per_chunk(name):
-    b = compare.budget(name)
+    b = suites.budget(name)
     assert b.pipeline.num_seeds == 3
     assert b.pipeline.env == preset(name).env and b.pipeline.sac == preset(name).sac
     sac_updates = b.pipeline.train.iterations_per_chunk * b.pipeline.train.updates_per_iteration
-    for method in compare.METHODS.values():
-        train = compare.method_train_config(b, method)
-        horizon = compare.method_horizon(b, method)
+    for method in suites.METHODS.values():
+        train = suites.method_train_config(b, method)
+        horizon = suites.method_horizon(b, method)
         decisions = train.iterations_per_chunk * train.rollout_steps * train.num_envs
         assert decisions * horizon == b.sim_steps_per_chunk, method.name
         assert train.num_chunks == b.pipeline.train.num_chunks, method.name
@@ -111,30 +122,30 @@ def test_every_method_gets_the_same_simulation_steps_and_updates_per_chunk(name)
         assert train.eval_max_steps * horizon >= b.pipeline.train.eval_max_steps * b.base_horizon
         if method.algo == "sac":
             assert train.iterations_per_chunk * train.updates_per_iteration == sac_updates
-    ppo_train, ppo_cfg = compare.ppo_setup(b)
+    ppo_train, ppo_cfg = suites.ppo_setup(b)
     rollout = ppo_train.num_envs * ppo_train.rollout_steps
     assert rollout % ppo_cfg.minibatch_size == 0
 
 
 def test_scaled_train_config_refuses_horizons_that_do_not_divide():
-    base = compare.budget("smoke").pipeline.train
+    base = suites.budget("smoke").pipeline.train
     with pytest.raises(ValueError, match="divide one another"):
-        compare.scaled_train_config(base, 10, 3)
+        suites.scaled_train_config(base, 10, 3)
 
 
 # ----------------------------------------------------------------------- smoke-budget runs
 
 
-def tiny_budget(**train_changes) -> compare.Budget:
+def tiny_budget(**train_changes) -> suites.Budget:
     """The smoke budget with one training chunk (a few iterations) and two final episodes;
     updates start after 8 transitions so that one chunk of 16 skill decisions learns."""
-    b = compare.budget("smoke")
+    b = suites.budget("smoke")
     changes = dict(num_chunks=1, min_replay_size=8) | train_changes
     train = dataclasses.replace(b.pipeline.train, **changes)
     return dataclasses.replace(b, pipeline=b.pipeline.replace(train=train, eval_episodes=2))
 
 
-ALL_AT_T0 = [m for m in compare.METHODS.values() if m.horizon is None or m.action == "control"]
+ALL_AT_T0 = [m for m in suites.METHODS.values() if m.horizon is None or m.action == "control"]
 
 
 @pytest.fixture(scope="module")
@@ -202,9 +213,11 @@ def test_the_suite_writes_plot_results_and_a_ranked_report(every_method):
 
 def test_a_rerun_needs_resume_and_then_skips_finished_methods(every_method):
     out_dir, payload, _ = every_method
-    with pytest.raises(compare.OutDirError, match="--resume"):
+    with pytest.raises(RunDirError, match="--resume"):
         compare.run_suite("main", tiny_budget(), out_dir, methods=ALL_AT_T0, log=lambda _: None)
-    with pytest.raises(compare.OutDirError, match="other settings"):
+    with pytest.raises(
+        RunDirError, match=r"different configuration.*\n.*eval_episodes: 2 in compare\.json, 3 now"
+    ):
         compare.run_suite(
             "main", tiny_budget(eval_episodes=3), out_dir, resume=True, log=lambda _: None
         )
@@ -223,7 +236,7 @@ def test_a_rerun_needs_resume_and_then_skips_finished_methods(every_method):
 # same code path as T = 10, which the suite fixture runs.
 @pytest.mark.parametrize("horizon", [1, 20])
 def test_skill_length_ablation_runs_with_its_own_priors(tmp_path, horizon):
-    method = compare.METHODS[f"asap_rl_t{horizon}"]
+    method = suites.METHODS[f"asap_rl_t{horizon}"]
     payload = compare.run_suite(
         "skill_length",
         tiny_budget(),
@@ -235,5 +248,5 @@ def test_skill_length_ablation_runs_with_its_own_priors(tmp_path, horizon):
     )
     result = payload["methods"][method.name]
     assert result["horizon"] == horizon
-    assert result["sim_steps_per_seed"] == compare.budget("smoke").sim_steps_per_chunk
+    assert result["sim_steps_per_seed"] == suites.budget("smoke").sim_steps_per_chunk
     assert (tmp_path / f"priors-T{horizon}" / "critic.msgpack").is_file()

@@ -13,26 +13,24 @@ import jax
 import numpy as np
 import pytest
 
+from asap_jax import checkpoint as ckpt
 from asap_jax.agents.sac import make_sac
 from asap_jax.files import FileValidationError
+from asap_jax.io import write_json_atomic
 from asap_jax.train import History
-from experiments import highway, pipeline
-from experiments.pipeline import (
+from experiments import highway, stages
+from experiments.artifacts import read_params, recovery_sections, write_recovered
+from experiments.pipeline import RunDirError, build_context
+from experiments.presets import preset
+from experiments.stages import (
     SUMMARY_NAMES,
-    RunDirError,
     StageInterrupted,
-    build_context,
     double_init,
-    read_params,
-    recovery_sections,
     stage_demos,
     stage_evaluate,
     stage_recovery,
     stage_rl,
-    write_json,
-    write_recovered,
 )
-from experiments.presets import preset
 
 
 @pytest.fixture(scope="module")
@@ -141,6 +139,11 @@ def test_existing_run_dir_needs_resume_and_the_same_config(smoke_run, capsys):
         == 2
     )
     assert "horizon" in capsys.readouterr().err
+    resume = ["--preset", "smoke", "--run-dir", str(smoke_run), "--resume"]
+    assert highway.main([*resume, "--env.num-maps", "2"]) == 2
+    assert "env.num_maps: 0 in config.json, 2 now" in capsys.readouterr().err
+    assert highway.main([*resume, "--env-params.reward-crash", "-1"]) == 2
+    assert "env_params.reward_crash: None in config.json, -1.0 now" in capsys.readouterr().err
     with pytest.raises(RunDirError):
         build_context(preset("smoke").replace(seed=9), smoke_run, resume=True)
 
@@ -180,6 +183,11 @@ def _fake_run(calls, interrupted_in=()):
     return fake
 
 
+def _fake_checkpoint(ckpt_dir: Path, chunks: int) -> None:
+    """A committed checkpoint after ``chunks`` chunks (its state is a stand-in)."""
+    ckpt.save_checkpoint(ckpt_dir, chunks, {"x": np.zeros(1, np.float32)}, {})
+
+
 def test_an_interrupted_critic_stage_writes_no_artifact_exits_130_and_resume_continues(
     smoke_run, tmp_path, monkeypatch, capsys
 ):
@@ -190,7 +198,7 @@ def test_an_interrupted_critic_stage_writes_no_artifact_exits_130_and_resume_con
     args = ["--preset", "smoke", "--run-dir", str(run_dir), "--no-progress"]
     args += ["--critic-updates", "250"]  # 3 chunks of 100 updates
     calls = []
-    monkeypatch.setattr(pipeline, "run", _fake_run(calls, interrupted_in=("critic",)))
+    monkeypatch.setattr(stages, "run", _fake_run(calls, interrupted_in=("critic",)))
     assert highway.main(args) == 130
     err = capsys.readouterr().err
     ckpt_dir = run_dir / "critic" / "checkpoints"
@@ -200,9 +208,9 @@ def test_an_interrupted_critic_stage_writes_no_artifact_exits_130_and_resume_con
     # What the old code left: the artifact of an interrupted stage beside a checkpoint of 1 of
     # its 3 chunks. --resume must continue the training, not trust the artifact.
     shutil.copy(smoke_run / "critic.msgpack", run_dir / "critic.msgpack")
-    (ckpt_dir / "chunk_00000001").mkdir(parents=True)
+    _fake_checkpoint(ckpt_dir, chunks=1)
     calls.clear()
-    monkeypatch.setattr(pipeline, "run", _fake_run(calls, interrupted_in=("asap_rl",)))
+    monkeypatch.setattr(stages, "run", _fake_run(calls, interrupted_in=("asap_rl",)))
     assert highway.main([*args, "--resume"]) == 130
     captured = capsys.readouterr()
     assert "written by an interrupted run (checkpoint after chunk 1 of 3)" in captured.out
@@ -221,13 +229,13 @@ def test_an_interrupted_rl_expert_writes_no_demonstrations(tmp_path, monkeypatch
     cfg = preset("smoke").replace(expert="rl")
     lines = []
     ctx = build_context(cfg, tmp_path, resume=False, progress=False, log=lines.append)
-    monkeypatch.setattr(pipeline, "run", _fake_run([], interrupted_in=("expert_rl",)))
+    monkeypatch.setattr(stages, "run", _fake_run([], interrupted_in=("expert_rl",)))
     with pytest.raises(StageInterrupted, match="RL expert training; checkpoint saved in"):
         stage_demos(ctx)
     assert not (tmp_path / "demos.npz").exists()
     # Demonstrations the old code collected from an interrupted expert are not trusted.
     (tmp_path / "demos.npz").write_bytes(b"left by an interrupted expert")
-    (tmp_path / "expert_rl" / "checkpoints" / "chunk_00000001").mkdir(parents=True)
+    _fake_checkpoint(tmp_path / "expert_rl" / "checkpoints", chunks=1)
     with pytest.raises(StageInterrupted):
         stage_demos(ctx)
     assert any(
@@ -247,7 +255,7 @@ def test_a_command_refused_at_start_up_leaves_nothing_that_blocks_the_fix(tmp_pa
     assert not (run_dir / "config.json").exists()
     # A directory holding only config.json (no stage wrote anything) is taken over.
     run_dir.mkdir()
-    write_json(run_dir / "config.json", {"preset": "smoke", "horizon": 40})
+    write_json_atomic(run_dir / "config.json", {"preset": "smoke", "horizon": 40})
     lines = []
     build_context(preset("smoke"), run_dir, resume=False, progress=False, log=lines.append)
     assert any("replaced" in line for line in lines)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from asap_jax.agents.replay import replay_memory_bytes
-from asap_jax.train import replay_item_spec
+from asap_jax.training import replay_item_spec
 from experiments import highway, memory
 from experiments.pipeline import build_context
 from experiments.presets import preset

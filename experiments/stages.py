@@ -1,0 +1,671 @@
+"""The stages of the ASAP-RL pipeline (paper Algorithm 1), each cached in the run directory.
+
+    1 stage_demos     demos.npz            expert demonstrations in control space
+    2 stage_recovery  recovered.npz        skill parameters θ of every T-step segment (D_θ)
+    3 stage_actor     actor.msgpack        the actor pretrained on D_θ (+ actor_history.json)
+    4 stage_critic    critic/, critic.msgpack  twin critics fitted with the actor frozen (D'_θ)
+    5 stage_rl        asap_rl/             SAC over skills from both pretrained networks
+    6 stage_evaluate  summary.json, learning_curves.png, episode_*.gif
+
+Each stage takes the run's ``Context``, returns its result and skips the work when its artifact
+is already there (validated by ``experiments.artifacts``). A training stage stopped by
+SIGINT/SIGTERM saves a checkpoint, writes no artifact and raises ``StageInterrupted``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from asap_jax import demos as demos_lib
+from asap_jax import skills
+from asap_jax.agents.sac import SAC, make_sac
+from asap_jax.files import FileValidationError, fingerprint, read_json
+from asap_jax.io import to_jsonable, write_bytes_atomic, write_json_atomic
+from asap_jax.priors import pretrain_actor
+from asap_jax.skill_env import SkillEnv
+from asap_jax.train import TrainConfig, run
+from experiments import report
+from experiments.artifacts import (
+    demos_sections,
+    read_params,
+    read_recovered,
+    recovery_sections,
+    unfinished_chunks,
+    write_recovered,
+)
+from experiments.presets import PipelineConfig
+
+
+class StageInterrupted(KeyboardInterrupt):
+    """A training stage stopped on SIGINT/SIGTERM after saving a checkpoint.
+
+    Its artifact was not written; ``--resume`` continues the stage from the checkpoint.
+
+    Attributes:
+        stage: the stage's name.
+        checkpoint_dir: where its checkpoint is.
+    """
+
+    def __init__(self, stage: str, checkpoint_dir: Path):
+        super().__init__(
+            f"interrupted during {stage}; checkpoint saved in {checkpoint_dir}; rerun with "
+            "--resume to continue"
+        )
+        self.stage = stage
+        self.checkpoint_dir = checkpoint_dir
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+
+def _cached_result(
+    ctx: Context, path: Path, ckpt_dir: Path | None, num_chunks: int, label: str
+) -> bool:
+    """Whether the stage result ``path`` can be used as cached.
+
+    A result next to a training checkpoint short of ``num_chunks`` was written by an
+    interrupted run of an older version (which saved results on interrupt): it is ignored, with
+    a message, and the training continues from the checkpoint.
+    """
+    if not path.exists():
+        return False
+    unfinished = None if ckpt_dir is None else unfinished_chunks(ckpt_dir, num_chunks)
+    if unfinished is None:
+        return True
+    ctx.log(
+        f"{label}: {path.name} was written by an interrupted run (checkpoint after chunk "
+        f"{unfinished} of {num_chunks}); ignoring it and continuing the training"
+    )
+    return False
+
+
+@dataclasses.dataclass
+class Context:
+    """What every stage needs: config, environments, agent, output folder and a logger."""
+
+    config: PipelineConfig
+    run_dir: Path
+    env: Any
+    env_params: Any
+    skill_env: SkillEnv
+    sac: SAC
+    progress: bool
+    log: Callable[[str], None]
+    timings: dict[str, float]
+    stage: str = "start-up"  # the stage running now (for the interrupt message)
+    stage_dir: Path | None = None  # its training folder, if it has checkpoints
+
+    @functools.cached_property
+    def train_env(self) -> Any:
+        """The auto-resetting skill-space environment the trainers use (one object, so that
+        ``asap_jax.train.run`` reuses its compiled programs across calls)."""
+        return envs.AutoResetWrapper(self.skill_env)
+
+
+def _timed(ctx: Context, stage: str, fn: Callable[[], Any]) -> Any:
+    start = time.perf_counter()
+    out = fn()
+    ctx.timings[stage] = ctx.timings.get(stage, 0.0) + time.perf_counter() - start
+    write_json_atomic(ctx.run_dir / "timings.json", ctx.timings)
+    return out
+
+
+def policy(sac: SAC, actor_params: Any, deterministic: bool) -> Callable:
+    """``(obs (B, ...), key) -> actions (B, k)`` of an actor."""
+    return lambda obs, key: sac.act(actor_params, obs, key, deterministic)
+
+
+def fresh_actor(ctx: Context, seed_offset: int) -> Any:
+    """Freshly initialised actor parameters from the key ``seed + seed_offset``."""
+    return ctx.sac.init(jax.random.PRNGKey(ctx.config.seed + seed_offset)).actor_params
+
+
+def rl_seeds(cfg: PipelineConfig) -> list[int]:
+    """The training seeds of the final RL stage: ``seed + 100 + i`` for each of ``num_seeds``."""
+    return [cfg.seed + 100 + i for i in range(cfg.num_seeds)]
+
+
+def _train_config(base: TrainConfig, updates: int) -> TrainConfig:
+    """``base`` with the number of chunks that gives at least ``updates`` updates."""
+    per_chunk = base.iterations_per_chunk * base.updates_per_iteration
+    return dataclasses.replace(base, num_chunks=max(1, -(-updates // per_chunk)))
+
+
+# ------------------------------------------------------------------------------------ stages
+
+
+def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
+    """Stage 1: expert demonstrations in control space.
+
+    Raises:
+        StageInterrupted: the RL expert's training was stopped (its checkpoint is saved, no
+            demonstrations are written).
+    """
+    cfg = ctx.config
+    path = ctx.run_dir / "demos.npz"
+    expert_dir = ctx.run_dir / "expert_rl"
+    expert_train = cfg.expert_train or cfg.train
+    ctx.stage, ctx.stage_dir = "demonstrations", None
+    if cfg.expert == "rl":
+        ctx.stage, ctx.stage_dir = "RL expert training", expert_dir
+    template = ctx.env.reset_state(jax.random.PRNGKey(0), ctx.env_params)
+    sections = demos_sections(cfg)
+    expert_ckpts = expert_dir / "checkpoints" if cfg.expert == "rl" else None
+    if _cached_result(ctx, path, expert_ckpts, expert_train.num_chunks, "[1/6] demonstrations"):
+        demos = demos_lib.load(path, template, config=sections)
+        ctx.log(f"[1/6] demonstrations: cached {path.name} ({demos.num_episodes} episodes)")
+        return demos
+    key = jax.random.PRNGKey(cfg.seed + 1)
+
+    def collect():
+        if cfg.expert == "rule":
+            return demos_lib.collect_rule_expert(
+                ctx.env,
+                ctx.env_params,
+                key,
+                num_episodes=cfg.demo_episodes,
+                horizon=cfg.horizon,
+                max_steps=cfg.demo_max_steps,
+                expert=cfg.rule_expert,
+            )
+        # The paper's RL expert: skill-space SAC without priors, rolled out deterministically.
+        state, history = run(
+            expert_train,
+            ctx.train_env,
+            ctx.env_params,
+            ctx.sac,
+            key=jax.random.PRNGKey(cfg.seed + 11),
+            run_dir=expert_dir,
+            resume=True,
+            progress=ctx.progress,
+        )
+        if history.interrupted:
+            raise StageInterrupted("RL expert training", expert_dir / "checkpoints")
+        ctx.stage, ctx.stage_dir = "demonstrations (RL expert roll-outs)", None
+        return demos_lib.collect_skill_agent(
+            ctx.skill_env,
+            ctx.env_params,
+            key,
+            policy(ctx.sac, state.agent.actor_params, True),
+            num_episodes=cfg.demo_episodes,
+            max_decisions=-(-cfg.demo_max_steps // cfg.horizon),
+        )
+
+    demos = _timed(ctx, "demos", collect)
+    demos.metadata.update(
+        env=to_jsonable(cfg.env), env_params=to_jsonable(cfg.env_params), seed=cfg.seed + 1
+    )
+    ctx.log(
+        f"[1/6] demonstrations: {demos.num_episodes} {cfg.expert}-expert episodes, success "
+        f"{demos.success.mean():.2f}, {demos.num_segments()} segments of {cfg.horizon} steps"
+    )
+    if cfg.demo_successful_only or cfg.expert == "rl":
+        demos = demos.select(demos.success)
+        if demos.num_episodes == 0:
+            raise RuntimeError(
+                "no successful expert episode to learn from; train the expert longer "
+                "(expert_train) or use --expert rule."
+            )
+    demos_lib.save(demos, path, config=sections)
+    return demos
+
+
+def stage_recovery(ctx: Context, demos: demos_lib.Demonstrations) -> dict[str, np.ndarray]:
+    """Stage 2: recover θ for every demonstration segment (batched, jitted)."""
+    path = ctx.run_dir / "recovered.npz"
+    cfg = ctx.config
+    ctx.stage, ctx.stage_dir = "recovery", None
+    action_size = ctx.skill_env.action_size
+    sections = recovery_sections(cfg, action_size)
+    if path.exists():
+        data = read_recovered(path, sections, action_size=action_size, skill=cfg.skill, demos=demos)
+        ctx.log(f"[2/6] recovery: cached {path.name} ({len(data['action'])} segments)")
+        return data
+
+    def recover_all():
+        seg = demos_lib.segments(demos)
+        if len(seg["episode"]) == 0:
+            raise RuntimeError("the demonstrations hold no complete skill segment.")
+        world = seg["world"]
+        origin = world[:, 0]
+        local = jax.vmap(skills.to_ego)(world[:, 1:, :4], origin[:, :2], origin[:, 2])
+        v0, a0 = origin[:, 3], origin[:, 4]
+        actions, errors = [], []
+        key = jax.random.PRNGKey(cfg.seed + 2)
+        for start in range(0, len(v0), cfg.recovery_batch):
+            sl = slice(start, start + cfg.recovery_batch)
+            n = len(v0[sl])
+            pad = cfg.recovery_batch - n  # one compiled shape for every batch
+            padf = lambda x, pad=pad: np.concatenate([x, np.repeat(x[-1:], pad, 0)])
+            key, k = jax.random.split(key)
+            if cfg.skill == "paper":
+                space = ctx.skill_env.space
+                res = skills.recover(
+                    space,
+                    padf(np.asarray(local[sl])),
+                    padf(v0[sl]),
+                    padf(a0[sl]),
+                    key=k,
+                    config=cfg.recovery,
+                )
+                actions.append(np.asarray(res.action)[:n])
+                errors.append(np.asarray(res.error)[:n])
+            else:
+                windows = reference_windows(np.asarray(local[sl]))
+                params, _ = skills.reference.recover(
+                    padf(windows), padf(v0[sl]), key=k, config=cfg.recovery
+                )
+                params = np.asarray(params)[:n]
+                actions.append(np.asarray(jax.vmap(skills.reference.params_to_action)(params)))
+                gen = jax.vmap(
+                    lambda p, v: skills.reference.generate(p[0], p[1], v, p[2], cfg.horizon)
+                )(params, v0[sl])
+                err = np.linalg.norm(np.asarray(gen)[:, 1:, :2] - windows[:, 1:, :2], axis=-1)
+                errors.append(err.mean(-1))
+        return {
+            "episode": seg["episode"],
+            "index": seg["index"],
+            "action": np.concatenate(actions).astype(np.float32),
+            "error": np.concatenate(errors).astype(np.float32),
+        }
+
+    data = _timed(ctx, "recovery", recover_all)
+    err = data["error"]
+    stats = {
+        "segments": len(err),
+        "error_mean_m": float(err.mean()),
+        "error_median_m": float(np.median(err)),
+        "error_p95_m": float(np.percentile(err, 95)),
+        "seconds": ctx.timings["recovery"],
+    }
+    write_json_atomic(ctx.run_dir / "recovery_stats.json", stats)
+    ctx.log(
+        f"[2/6] recovery: {len(err)} segments in {stats['seconds']:.1f} s, position error "
+        f"mean {stats['error_mean_m']:.3f} m, median {stats['error_median_m']:.3f} m, "
+        f"p95 {stats['error_p95_m']:.3f} m"
+    )
+    write_recovered(path, data, sections)
+    return data
+
+
+def reference_windows(local: np.ndarray) -> np.ndarray:
+    """Ego-frame (M, T, 4) [x, y, heading, speed] to the original's (M, T + 1, 4) windows
+    [x, y, speed, yaw_deg] with the start point at the origin."""
+    m = local.shape[0]
+    start = np.zeros((m, 1, 4), local.dtype)
+    start[:, 0, 2] = local[:, 0, 3]
+    body = np.stack([local[..., 0], local[..., 1], local[..., 3], np.degrees(local[..., 2])], -1)
+    return np.concatenate([start, body], axis=1)
+
+
+def demo_observations(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> Any:
+    """The observation at the start of every recovered segment (rendered from the scenes)."""
+    scenes = jax.tree_util.tree_map(
+        lambda x: jnp.asarray(x)[data["episode"], data["index"]], demos.scenes
+    )
+    observe = jax.jit(jax.vmap(ctx.env.observe, in_axes=(0, None)))
+    return observe(scenes, ctx.env_params)
+
+
+def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> Any:
+    """Stage 3: pretrain the actor on D_θ (paper Eq. 2)."""
+    path = ctx.run_dir / "actor.msgpack"
+    ctx.stage, ctx.stage_dir = "actor pretraining", None
+    template = fresh_actor(ctx, 3)
+    if path.exists():
+        params = read_params(path, template, "actor network")
+        ctx.log(f"[3/6] actor pretraining: cached {path.name}")
+        return params
+
+    def train():
+        obs = demo_observations(ctx, demos, data)
+        return pretrain_actor(
+            ctx.sac,
+            template,
+            obs,
+            data["action"],
+            jax.random.PRNGKey(ctx.config.seed + 3),
+            ctx.config.actor_pretrain,
+        )
+
+    params, history = _timed(ctx, "actor_pretrain", train)
+    write_json_atomic(ctx.run_dir / "actor_history.json", history)
+    ctx.log(
+        f"[3/6] actor pretraining: held-out NLL {history[0]['val_nll']:.3f} -> "
+        f"{min(h['val_nll'] for h in history):.3f} over {len(history) - 1} epochs"
+    )
+    write_bytes_atomic(path, flax.serialization.to_bytes(params))
+    return params
+
+
+def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
+    """Stage 4: fit the twin critics by SAC policy evaluation with the pretrained actor frozen.
+
+    The frozen actor collects D'_θ in the environment; only the critics (and their targets)
+    learn, for ``critic_pretrain_updates`` updates (the original: 4000).
+
+    Raises:
+        StageInterrupted: training was stopped; its checkpoint is in ``critic/checkpoints``
+            and ``critic.msgpack`` is not written.
+    """
+    path = ctx.run_dir / "critic.msgpack"
+    cfg = ctx.config
+    stage_dir = ctx.run_dir / "critic"
+    ctx.stage, ctx.stage_dir = "critic pretraining", stage_dir
+    fresh = ctx.sac.init(jax.random.PRNGKey(cfg.seed + 4))
+    template = {"critic": fresh.critic_params, "target": fresh.target_critic_params}
+    train_cfg = _train_config(cfg.critic_train, cfg.critic_pretrain_updates)
+    ckpts = stage_dir / "checkpoints"
+    if _cached_result(ctx, path, ckpts, train_cfg.num_chunks, "[4/6] critic pretraining"):
+        saved = read_params(path, template, "critic networks")
+        ctx.log(f"[4/6] critic pretraining: cached {path.name}")
+        return saved["critic"], saved["target"]
+    frozen_cfg = dataclasses.replace(cfg.sac, freeze_actor_updates=cfg.critic_pretrain_updates)
+    frozen = make_sac(frozen_cfg, ctx.sac.obs_shape, ctx.sac.obs_dtype, ctx.sac.action_size)
+    init = frozen.init_from(jax.random.PRNGKey(cfg.seed + 4), actor_params=actor_params)
+
+    def train():
+        return run(
+            train_cfg,
+            ctx.train_env,
+            ctx.env_params,
+            frozen,
+            key=jax.random.PRNGKey(cfg.seed + 4),
+            run_dir=stage_dir,
+            resume=True,
+            init_state=init,
+            progress=ctx.progress,
+        )
+
+    state, history = _timed(ctx, "critic_pretrain", train)
+    if history.interrupted:
+        raise StageInterrupted("critic pretraining", stage_dir / "checkpoints")
+    losses = [r.get("train/critic_loss") for r in history.records]
+    losses = [x for x in losses if x is not None]
+    if losses:
+        ctx.log(f"[4/6] critic pretraining: TD loss {losses[0]:.3f} -> {losses[-1]:.3f}")
+    params = {"critic": state.agent.critic_params, "target": state.agent.target_critic_params}
+    write_json_atomic(ctx.run_dir / "critic_history.json", history.records)
+    # Written last: its presence marks the stage as finished.
+    write_bytes_atomic(path, flax.serialization.to_bytes(params))
+    return params["critic"], params["target"]
+
+
+def double_init(ctx: Context, actor_params: Any, critic_params: Any, target_params: Any):
+    """The ASAP-RL start: both pretrained networks, fresh optimisers, α back to its initial
+    value (as the original's double initialisation)."""
+    return ctx.sac.init_from(
+        jax.random.PRNGKey(ctx.config.seed + 5),
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=target_params,
+    )
+
+
+def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any, list[dict]]:
+    """Stage 5: SAC over skills from ``init_state``, ``num_seeds`` seeds in one vmap.
+
+    Returns:
+        ``(actor_params, history_records)``: the final actors (leading seed axis) and the
+        per-chunk records. A finished stage is cached in ``<name>/final.msgpack`` and
+        ``<name>/history.json``; an interrupted one resumes from its checkpoints.
+
+    Raises:
+        StageInterrupted: training was stopped; its checkpoint is in ``<name>/checkpoints``.
+    """
+    cfg = ctx.config
+    seeds = rl_seeds(cfg)
+    final_path = ctx.run_dir / name / "final.msgpack"
+    history_path = ctx.run_dir / name / "history.json"
+    template = jax.vmap(lambda k: ctx.sac.init(k).actor_params)(
+        jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
+    )
+    ctx.stage, ctx.stage_dir = name, ctx.run_dir / name
+    if final_path.exists() and history_path.exists():
+        params = read_params(final_path, template, f"{name} actor networks")
+        records = read_json(history_path, list)
+        if not all(isinstance(r, dict) and "env_steps" in r for r in records):
+            raise FileValidationError(
+                f"{history_path} does not hold training records (dicts with env_steps); delete "
+                f"it and {final_path} to redo the stage's end from its checkpoint."
+            )
+        ctx.log(f"[5/6] {name}: cached {final_path.parent.name}/{final_path.name}")
+        return params, records
+
+    def train():
+        return run(
+            cfg.train,
+            ctx.train_env,
+            ctx.env_params,
+            ctx.sac,
+            seeds=seeds,
+            run_dir=ctx.run_dir / name,
+            resume=True,
+            init_state=init_state,
+            progress=ctx.progress,
+        )
+
+    state, history = _timed(ctx, name, train)
+    if history.interrupted:
+        raise StageInterrupted(name, ctx.run_dir / name / "checkpoints")
+    ctx.log(
+        f"[5/6] {name}: {len(history.records)} chunks, "
+        f"{history.records[-1]['env_steps'] if history.records else 0:,} skill steps per seed"
+    )
+    write_json_atomic(history_path, history.records)
+    # Written last: with history.json, its presence marks the stage as finished.
+    write_bytes_atomic(final_path, flax.serialization.to_bytes(state.agent.actor_params))
+    return state.agent.actor_params, history.records
+
+
+# ---------------------------------------------------------------------------------- evaluation
+
+
+def evaluate_episodes(
+    skill_env: SkillEnv,
+    env_params: Any,
+    act: Callable,
+    actor_params: Any,
+    key: jax.Array,
+    num_episodes: int,
+    max_decisions: int,
+) -> dict[str, np.ndarray]:
+    """Per-episode results of ``num_episodes`` fresh episodes of the deterministic policy.
+
+    One jitted scan over vmapped episodes; the actor parameters are traced, so every seed and
+    every checkpoint of one agent reuses one compiled program. Episodes that have not ended
+    after ``max_decisions`` skills count as they stand.
+
+    Args:
+        skill_env, env_params: the skill-space environment (not auto-resetting).
+        act: ``act(actor_params, obs, key, deterministic) -> actions`` (e.g. ``sac.act``).
+        actor_params: the actor's parameters.
+        key: PRNG key of the episodes.
+        num_episodes, max_decisions: static sizes.
+
+    Returns:
+        Host arrays (num_episodes,): ``return``, every env metric, and ``decisions``.
+    """
+    return jax.device_get(
+        _evaluate(skill_env, env_params, act, actor_params, key, num_episodes, max_decisions)
+    )
+
+
+def _evaluate(skill_env, env_params, act, actor_params, key, num_episodes, max_decisions):
+    reset_key, run_key = jax.random.split(key)
+    obs, state = jax.vmap(skill_env.reset, in_axes=(0, None))(
+        jax.random.split(reset_key, num_episodes), env_params
+    )
+
+    def body(carry, k):
+        obs, state, total, count = carry
+        act_key, step_key = jax.random.split(k)
+        active = ~state.done
+        actions = act(actor_params, obs, act_key, True)
+        obs, state, reward, *_ = jax.vmap(skill_env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(step_key, num_episodes), state, actions, env_params
+        )
+        return (obs, state, total + reward, count + active), None
+
+    zeros = jnp.zeros((num_episodes,))
+    (_, state, total, count), _ = jax.lax.scan(
+        body, (obs, state, zeros, zeros), jax.random.split(run_key, max_decisions)
+    )
+    out = {"return": total, "decisions": count}
+    out.update(jax.vmap(skill_env.env.metrics)(state))
+    return out
+
+
+_evaluate = jax.jit(_evaluate, static_argnums=(0, 2, 5, 6))
+
+
+def record_episode(
+    skill_env: SkillEnv, env_params: Any, policy_fn: Callable, key: jax.Array, max_decisions: int
+) -> list[np.ndarray]:
+    """RGB frames of one episode, one per skill, with the planned skill drawn (paper Fig. 6)."""
+    from envs.render import render_rgb
+
+    @jax.jit
+    def rollout(key):
+        reset_key, run_key = jax.random.split(key)
+        obs, state = skill_env.reset(reset_key, env_params)
+
+        def body(carry, k):
+            obs, state = carry
+            act_key, step_key = jax.random.split(k)
+            action = policy_fn(obs[None], act_key)[0]
+            plan, _ = skill_env.plan(state, action)
+            nxt_obs, nxt, *_ = skill_env.step(step_key, state, action, env_params)
+            return (nxt_obs, nxt), (state, plan)
+
+        _, (states, plans) = jax.lax.scan(
+            body, (obs, state), jax.random.split(run_key, max_decisions)
+        )
+        return states, plans
+
+    states, plans = rollout(key)
+    draw = jax.jit(lambda s, p: render_rgb(skill_env.config, s, trajectory=p))
+    frames = []
+    done = np.asarray(states.done)
+    for i in range(max_decisions):
+        scene = jax.tree_util.tree_map(lambda x, i=i: x[i], states)
+        frames.append(np.asarray(draw(scene, plans[i])))
+        if done[i]:
+            break
+    return frames
+
+
+def stage_evaluate(
+    ctx: Context, actor_params: Any, records: list[dict] | None, name: str = "asap_rl"
+) -> dict:
+    """Stage 6: held-out evaluation, summary.json, learning curves and a GIF (cached)."""
+    cfg = ctx.config
+    summary_path = ctx.run_dir / "summary.json"
+    ctx.stage, ctx.stage_dir = "evaluation", None
+    config_fp = fingerprint(to_jsonable(cfg))
+    if summary_path.exists():
+        summary = read_json(summary_path, dict)
+        if "metrics" not in summary:
+            raise FileValidationError(
+                f"{summary_path} holds no metrics: it is not a summary of this pipeline; "
+                "delete it to evaluate again."
+            )
+        if summary.get("config_fingerprint") != config_fp:
+            older = "config_fingerprint" not in summary
+            raise FileValidationError(
+                f"{summary_path} was "
+                + ("written by an older version of asap-jax" if older else "made by another run")
+                + f" (configuration fingerprint {summary.get('config_fingerprint')!r}, this run "
+                f"{config_fp!r}); delete it to evaluate again."
+            )
+        ctx.log("[6/6] evaluation: cached summary.json")
+        return summary
+    per_seed = []
+    key = jax.random.PRNGKey(cfg.seed + 10_000)  # seeds no training stage uses
+
+    def evaluate_all():
+        for s in range(cfg.num_seeds):
+            params = jax.tree_util.tree_map(lambda x, s=s: x[s], actor_params)
+            per_seed.append(
+                evaluate_episodes(
+                    ctx.skill_env,
+                    ctx.env_params,
+                    ctx.sac.act,
+                    params,
+                    jax.random.fold_in(key, s),
+                    cfg.eval_episodes,
+                    cfg.eval_max_decisions,
+                )
+            )
+
+    _timed(ctx, "evaluate", evaluate_all)
+    summary = summarise(per_seed)
+    summary.update(
+        preset=cfg.preset,
+        method=name,
+        config_fingerprint=config_fp,
+        eval_episodes_per_seed=cfg.eval_episodes,
+        num_seeds=cfg.num_seeds,
+        wall_clock_s={**ctx.timings, "total": sum(ctx.timings.values())},
+    )
+    for extra in ("recovery_stats.json",):
+        p = ctx.run_dir / extra
+        if p.exists():
+            summary[extra.removesuffix(".json")] = read_json(p, dict)
+    if records:
+        report.plot_suite(
+            {name: records}, ctx.run_dir / "learning_curves.png", horizon={name: cfg.horizon}
+        )
+    for g in range(cfg.gif_episodes):
+        params = jax.tree_util.tree_map(lambda x: x[0], actor_params)
+        frames = record_episode(
+            ctx.skill_env,
+            ctx.env_params,
+            policy(ctx.sac, params, True),
+            jax.random.fold_in(key, 1000 + g),
+            cfg.eval_max_decisions,
+        )
+        from envs.render import write_episode_gif
+
+        write_episode_gif(frames, ctx.run_dir / f"episode_{g}.gif", fps=4)
+    # Written last: its presence marks the whole pipeline as finished.
+    write_json_atomic(summary_path, summary)
+    return summary
+
+
+SUMMARY_NAMES = {
+    "return": "episode_reward",
+    "success": "success_rate",
+    "road_completion": "road_completion",
+    "collision": "collision_rate",
+    "passed_cars": "passed_cars_per_episode",
+    "timeout": "timeout_rate",
+    "mean_speed": "mean_speed_mps",
+}
+
+
+def summarise(per_seed: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+    """Mean and std over all evaluation episodes of all seeds, plus per-seed means."""
+    out: dict[str, Any] = {"metrics": {}, "per_seed": []}
+    for key, name in SUMMARY_NAMES.items():
+        values = np.concatenate([np.asarray(r[key], np.float64) for r in per_seed])
+        seed_means = [float(np.mean(r[key])) for r in per_seed]
+        out["metrics"][name] = {
+            "mean": float(values.mean()),
+            "std": float(values.std()),
+            "std_over_seeds": float(np.std(seed_means)),
+        }
+    for r in per_seed:
+        out["per_seed"].append({name: float(np.mean(r[k])) for k, name in SUMMARY_NAMES.items()})
+    return out

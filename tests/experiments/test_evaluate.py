@@ -1,0 +1,69 @@
+"""``python -m experiments.evaluate``: its command line, and evaluating a run's checkpoint, its
+final actors and an exported policy without building a trainer."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+import tyro
+
+from asap_jax import checkpoint as ckpt
+from asap_jax.agents.sac import make_sac
+from asap_jax.files import canonical
+from asap_jax.policy import actor_template
+from asap_jax.skill_env import SkillEnv
+from experiments import evaluate
+from experiments.artifacts import to_jsonable
+from experiments.presets import preset
+
+
+def test_the_command_line_keeps_its_flags_and_defaults(tmp_path, capsys):
+    args = tyro.cli(evaluate.EvaluateArgs, args=["--run", str(tmp_path)])
+    assert args == evaluate.EvaluateArgs(run=tmp_path)
+    assert (args.stage, args.source, args.episodes, args.seed) == (
+        "asap_rl",
+        "checkpoint",
+        100,
+        12345,
+    )
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.main(["--run", str(tmp_path), "--episodes", "0"])
+    assert exit_info.value.code == 2
+    assert "--episodes must be an integer >= 1" in capsys.readouterr().err
+    assert evaluate.main(["--run", str(tmp_path / "nowhere")]) == 2
+    assert "has no config.json" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_checkpoint_its_final_actors_and_an_exported_policy_evaluate_alike(tmp_path, capsys):
+    cfg = preset("smoke")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(canonical(to_jsonable(cfg))))
+    env, _ = cfg.make_env()
+    action_size = SkillEnv(env, skill=cfg.skill, horizon=cfg.horizon).action_size
+    sac = make_sac(cfg.sac, tuple(env.observation_shape), env.observation_dtype, action_size)
+    rng = np.random.default_rng(0)
+    actors = jax.tree.map(
+        lambda s: (0.1 * rng.standard_normal(s.shape)).astype(s.dtype),
+        actor_template(sac, cfg.num_seeds),
+    )
+    state = {"agent": {"actor_params": actors, "log_alpha": np.zeros(cfg.num_seeds)}}
+    ckpt.save_checkpoint(run / "asap_rl" / "checkpoints", 3, state, {})
+    ckpt.save_params(run / "asap_rl" / "final_params", actors)
+
+    def summary(*flags):
+        out = tmp_path / "summary.json"
+        assert evaluate.main(["--run", str(run), "--episodes", "1", "--out", str(out), *flags]) == 0
+        return json.loads(out.read_text())
+
+    from_checkpoint = summary("--export", str(tmp_path / "policies"))
+    assert from_checkpoint["source"] == "asap_rl/checkpoints/chunk_00000003"
+    assert len(from_checkpoint["per_seed"]) == cfg.num_seeds
+    assert summary("--source", "final")["per_seed"] == from_checkpoint["per_seed"]
+    exported = summary("--policy", str(tmp_path / "policies" / "seed_0"))
+    assert exported["per_seed"] == from_checkpoint["per_seed"][:1]
+    assert "episode_reward" in capsys.readouterr().out
