@@ -46,6 +46,13 @@ from envs.lanegraph.geometry import (
     lane_project,
 )
 from envs.lanegraph.network import RoadMap
+from envs.lanegraph.raster import (
+    RoadImages,
+    render_road_images,
+    road_channel,
+    road_layers,
+    road_layers_analytic,
+)
 
 __all__ = [
     "LANE_ARC",
@@ -57,6 +64,7 @@ __all__ = [
     "LINE_SIDE",
     "BankConfig",
     "MapBank",
+    "RoadImages",
     "RoadMap",
     "build_bank",
     "generate_maps",
@@ -64,4 +72,8 @@ __all__ = [
     "lane_pose",
     "lane_project",
     "pack_bank",
+    "render_road_images",
+    "road_channel",
+    "road_layers",
+    "road_layers_analytic",
 ]
