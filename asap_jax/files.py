@@ -22,7 +22,6 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-import flax.serialization
 import jax
 import numpy as np
 
@@ -194,33 +193,3 @@ def check_leaves(
             f"{path} is not a {what} of this run: it has the extra leaf {extra[0]} (another "
             "architecture?). Delete it to redo the stage."
         )
-
-
-def load_params(path: str | os.PathLike, template: PyTree, *, what: str = "network") -> PyTree:
-    """Network parameters saved as ``flax.serialization.to_bytes(params)`` (a flax msgpack
-    file), checked against ``template`` (tree structure, every leaf's shape and dtype) before
-    they are used. Networks written by ``asap_jax.checkpoint.save_params`` are orbax
-    directories instead, read by ``asap_jax.checkpoint.load_params``.
-
-    Raises:
-        FileValidationError: unreadable, truncated, not msgpack, or another network.
-    """
-    path = Path(path)
-    try:
-        state = flax.serialization.msgpack_restore(path.read_bytes())
-    except READ_ERRORS as err:
-        raise FileValidationError(
-            f"{path} is not a readable {what} file ({type(err).__name__}: {err}); it is "
-            "truncated or corrupt: delete it to redo the stage."
-        ) from err
-    if not isinstance(state, dict):
-        raise FileValidationError(
-            f"{path} holds a {type(state).__name__}, not {what} parameters; delete it to redo "
-            "the stage."
-        )
-    expected = flax.serialization.to_state_dict(template)
-    check_tree(state, expected, path=path, what=what)
-    try:
-        return flax.serialization.from_state_dict(template, state)
-    except READ_ERRORS as err:  # pragma: no cover - check_tree already compared every leaf
-        raise FileValidationError(f"{path} does not fit this run's {what} ({err}).") from err

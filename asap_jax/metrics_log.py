@@ -98,7 +98,7 @@ class ProgressBar:
 
     SUMMARY_KEYS = (
         ("train/episode_return", "return"),
-        ("eval/return_mean", "eval"),
+        ("eval/return", "eval"),
         ("time/env_steps_per_s", "steps/s"),
     )
 

@@ -52,7 +52,7 @@ class Environment(Protocol):
             road_completion, collision), valid on the final step of an episode. Trainers average
             them over the episodes that ended and log them as `train/<name>` / `eval/<name>`.
         `info["scene"]`: a compact pytree from which the observation `info["final_observation"]`
-            can be re-rendered (see `asap_jax.train.CompactReplay`).
+            can be re-rendered (see `asap_jax.training.CompactReplay`).
     """
 
     action_size: int

@@ -32,7 +32,7 @@ import tyro
 from asap_jax.agents import networks
 from asap_jax.agents.sac import SACConfig, make_sac
 from asap_jax.io import machine_info
-from asap_jax.train import TrainConfig, make_train
+from asap_jax.training import TrainConfig, make_train
 from asap_jax.types import Transition
 from benchmarks.common import print_table, time_jitted, write_result
 

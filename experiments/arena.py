@@ -21,11 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from asap_jax import acting
 from asap_jax.agents.ppo import make_ppo
 from asap_jax.agents.sac import make_sac
 from asap_jax.io import to_jsonable, write_json_atomic
 from asap_jax.skill_env import SkillEnv
-from asap_jax.train import TrainConfig, evaluate, run
+from asap_jax.training import Programs, TrainConfig, compile_run, run
+from asap_jax.training.runner import EVAL_KEY_SALT
+from experiments import report
 from experiments.pipeline import build_context
 from experiments.stages import (
     Context,
@@ -38,7 +41,8 @@ from experiments.stages import (
 )
 from experiments.suites import Budget, Method, method_horizon, method_train_config, ppo_setup
 
-FINAL_METRICS = ("return", "success", "road_completion", "collision", "passed_cars")
+# The ranked metrics of the paper's three stages, in `asap_jax.acting`'s names.
+FINAL_METRICS = report.METRICS
 
 
 @dataclasses.dataclass
@@ -84,7 +88,7 @@ def seeds_of(b: Budget) -> list[int]:
 
 
 def eval_points(train: TrainConfig) -> list[int]:
-    """Chunks after which ``asap_jax.train.run`` evaluates."""
+    """Chunks after which ``asap_jax.training.run`` evaluates."""
     every = train.eval_every_chunks
     if not every:
         return []
@@ -117,11 +121,12 @@ class Setting:
 
 
 class Arena:
-    """The environments, agents and evaluators of one suite, each built once.
+    """The environments, agents, training programs and evaluators of one suite, each built once.
 
-    ``asap_jax.train.run`` reuses compiled programs for the same (config, env, params, agent)
-    objects, so methods that differ only in their initial state (No Prior, Initiate Actor,
-    ASAP-RL) compile their training chunk once; evaluators are cached the same way.
+    Methods that differ only in their initial state (No Prior, Initiate Actor, ASAP-RL) share
+    one setting and one training config, so they share the `Programs` of `programs()` and
+    compile their training chunk once; evaluators are held the same way. The arena builds and
+    holds every object it keys by, so the keys stay valid for its lifetime.
     """
 
     def __init__(
@@ -183,16 +188,33 @@ class Arena:
             agent = self._get("sac", lambda: make_sac(b.pipeline.sac, *obs, env.action_size))
         return Setting(horizon, train_env, self.env_params, agent, agent.act, None)
 
+    def programs(self, setting: Setting, train: TrainConfig, num_seeds: int) -> Programs:
+        """The compiled training programs of ``setting`` under ``train`` for ``num_seeds``
+        vmapped seeds (built on first use, then shared by every method with the same ones)."""
+        return self._get(
+            ("programs", id(setting.train_env), id(setting.agent), train, num_seeds),
+            lambda: compile_run(
+                train,
+                setting.train_env,
+                setting.env_params,
+                setting.agent,
+                num_seeds=num_seeds,
+                compiler_options=self.compiler_options,
+            ),
+        )
+
     def evaluator(
         self, setting: Setting, num_episodes: int, max_steps: int
     ) -> Callable[[Any, jax.Array], dict[str, jax.Array]]:
-        """``(stacked params, keys (S,)) -> per-seed results`` of ``asap_jax.train.evaluate``
-        (deterministic policy; each env's first episode), jitted once per setting and size."""
+        """``(stacked params, keys (S,)) -> per-seed means`` of `asap_jax.acting.evaluate`
+        (deterministic policy; each env's first episode; `acting.summarise_episodes` names),
+        jitted once per setting and size."""
         env, params, act = setting.train_env, setting.env_params, setting.act
 
         def one(policy_params, key):
             policy = lambda obs, k: act(policy_params, obs, k, True)
-            return evaluate(env, params, policy, key, num_episodes, max_steps)
+            per_episode = acting.evaluate(env, params, policy, key, num_episodes, max_steps)
+            return acting.summarise_episodes(per_episode)
 
         return self._get(
             ("eval", id(env), id(act), num_episodes, max_steps),
@@ -211,7 +233,7 @@ def bc_records(
     """
     per_chunk = train.iterations_per_chunk * train.rollout_steps * train.num_envs
     evaluate_all = arena.evaluator(setting, train.eval_episodes, train.eval_max_steps)
-    keys = jnp.stack([jax.random.fold_in(jax.random.key(s), 0x5EED) for s in seeds])
+    keys = jnp.stack([jax.random.fold_in(jax.random.key(s), EVAL_KEY_SALT) for s in seeds])
     results = jax.device_get(evaluate_all(_stack(setting.priors.actor, len(seeds)), keys))
     evals = {f"eval/{k}": [float(x) for x in np.asarray(v)] for k, v in results.items()}
     return [
@@ -271,7 +293,7 @@ def run_method(b: Budget, method: Method, arena: Arena) -> dict[str, Any] | None
             resume=True,
             init_state=init_state,
             progress=arena.progress,
-            compiler_options=arena.compiler_options,
+            programs=arena.programs(setting, train, len(seeds)),
         )
         records, interrupted = history.records, history.interrupted
         stacked = agent.policy_params(state.agent)
@@ -300,7 +322,7 @@ def run_method(b: Budget, method: Method, arena: Arena) -> dict[str, Any] | None
         "decisions_per_seed": int(decisions),
         "sim_steps_per_seed": int(decisions * horizon),
         "updates_per_seed": int(updates),
-        "final_per_seed": {m: final["return_mean" if m == "return" else m] for m in FINAL_METRICS},
+        "final_per_seed": {m: final[m] for m in FINAL_METRICS},
         "final_other": {k: v for k, v in final.items() if k not in FINAL_METRICS},
         "final_eval": {"episodes_per_seed": cfg.eval_episodes, "max_decisions": max_decisions},
         "wall_clock_s": wall,

@@ -25,7 +25,6 @@ from asap_jax.files import (
     canonical,
     check_fingerprint,
     fingerprint,
-    load_params,
 )
 from asap_jax.io import to_jsonable, write_bytes_atomic
 from experiments.presets import PipelineConfig
@@ -37,22 +36,27 @@ STAGE_ARTIFACTS = {
     "expert_rl": ("demos.npz",),
     "demos": ("demos.npz",),
     "recovery": ("recovered.npz",),
-    "actor": ("actor.msgpack",),
-    "critic": ("critic.msgpack",),
-    "asap_rl": ("asap_rl/final.msgpack", "asap_rl/history.json"),
+    "actor": ("actor_params",),
+    "critic": ("critic_params",),
+    "asap_rl": ("asap_rl/final_params", "asap_rl/history.json"),
     "evaluate": ("summary.json",),
 }
 
 
 def read_params(path: Path, template: Any, what: str = "network") -> Any:
-    """Network parameters saved as ``flax.serialization.to_bytes(...)``, checked
+    """Network parameters saved by `write_params` (an orbax parameter directory), checked
     against ``template`` (tree structure, every leaf's shape and dtype).
 
     Raises:
         FileValidationError: naming the file and the first mismatching leaf (e.g. a network of
-            another width), or saying that it is truncated or not a network file.
+            another width), or saying that it is truncated or not a network directory.
     """
-    return load_params(path, template, what=what)
+    return ckpt.load_params(path, template, what=what)
+
+
+def write_params(path: Path, params: Any, what: str = "network") -> None:
+    """Saves network parameters atomically (`asap_jax.checkpoint.save_params`)."""
+    ckpt.save_params(path, params, what=what)
 
 
 def demos_sections(cfg: PipelineConfig) -> dict[str, Any]:
@@ -194,7 +198,7 @@ def _check_recovered_arrays(
 
 def stage_finished(run_dir: Path, stage: str) -> bool:
     """Whether ``stage``'s artifact is in ``run_dir`` (it will be read, not recomputed)."""
-    return all((run_dir / a).is_file() for a in STAGE_ARTIFACTS[stage])
+    return all((run_dir / a).exists() for a in STAGE_ARTIFACTS[stage])
 
 
 def unfinished_chunks(ckpt_dir: Path, num_chunks: int) -> int | None:

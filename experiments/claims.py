@@ -29,8 +29,8 @@ def _early_drop(results: dict, method: str, reference: str) -> tuple[bool, str]:
     starting level ``reference`` (a fixed policy) by more than the reference's std."""
 
     def curve(name):
-        rows = [r for r in results[name]["records"] if r.get("eval/return_mean") is not None]
-        return [float(np.mean(r["eval/return_mean"])) for r in rows]
+        rows = [r for r in results[name]["records"] if r.get("eval/return") is not None]
+        return [float(np.mean(r["eval/return"])) for r in rows]
 
     ours, ref = curve(method), curve(reference)
     if not ours or not ref:

@@ -27,6 +27,7 @@ import tyro
 
 from asap_jax.files import FileValidationError
 from asap_jax.io import machine_info, write_json_atomic
+from asap_jax.training import FAST_COMPILE
 from experiments import report
 from experiments.arena import Arena, priors_dirname, read_json_if_exists, run_method
 from experiments.claims import paper_claims
@@ -44,9 +45,6 @@ from experiments.suites import (
     method_horizon,
     suite_methods,
 )
-
-# About half the CPU compile time for slower programs: for compile-bound smoke runs.
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
 
 
 def run_suite(

@@ -20,25 +20,24 @@ import jax
 import numpy as np
 import tyro
 
+from asap_jax import acting
 from asap_jax import checkpoint as ckpt
-from asap_jax import files
 from asap_jax.agents.sac import make_sac
 from asap_jax.files import FileValidationError, read_json
 from asap_jax.policy import Policy, actor_template, load_policy, make_policy, save_policy
 from asap_jax.skill_env import SkillEnv
-from asap_jax.train import TrainConfig
+from asap_jax.training import TrainConfig
 from experiments.pipeline import (
-    SUMMARY_NAMES,
-    evaluate_episodes,
+    SUMMARY_METRICS,
     record_episode,
     summarise,
     write_json,
 )
 from experiments.presets import PRESETS, PipelineConfig, preset
 
-# Names of a stage's final actors (``experiments.pipeline.stage_rl``): an orbax parameter
-# directory (``asap_jax.checkpoint.save_params``) or a flax msgpack file.
-FINAL_ARTIFACTS = ("final_params", "final.msgpack")
+# The final actors of a stage (``experiments.stages.stage_rl``): an orbax parameter directory
+# (``asap_jax.checkpoint.save_params``).
+FINAL_ARTIFACT = "final_params"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,14 +140,10 @@ def load_policies(args: EvaluateArgs, cfg: PipelineConfig, sac: Any) -> tuple[li
             stage_dir / "checkpoints", template, part=("agent", "actor_params")
         )
     else:
-        found = [stage_dir / name for name in FINAL_ARTIFACTS if (stage_dir / name).exists()]
-        if not found:
-            raise FileNotFoundError(f"{stage_dir} holds no final actors ({FINAL_ARTIFACTS}).")
-        path = found[0]
-        if path.is_dir():
-            actors = ckpt.load_params(path, template, what=what)
-        else:
-            actors = files.load_params(path, template, what=what)
+        path = stage_dir / FINAL_ARTIFACT
+        if not path.exists():
+            raise FileNotFoundError(f"{stage_dir} holds no final actors ({FINAL_ARTIFACT}/).")
+        actors = ckpt.load_params(path, template, what=what)
     policies = [
         make_policy(sac, jax.tree.map(lambda x, s=s: np.asarray(x)[s], actors), {"seed": s})
         for s in range(cfg.num_seeds)
@@ -171,23 +166,22 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    evaluator = acting.make_evaluator(
+        skill_env,
+        env_params,
+        lambda params, obs, key: policies[0].apply(params, obs, key, True),
+        args.episodes,
+        cfg.eval_max_decisions,
+    )
     per_seed = [
-        evaluate_episodes(
-            skill_env,
-            env_params,
-            policy.apply,
-            policy.params,
-            jax.random.fold_in(jax.random.PRNGKey(args.seed), s),
-            args.episodes,
-            cfg.eval_max_decisions,
-        )
+        evaluator(policy.params, jax.random.fold_in(jax.random.PRNGKey(args.seed), s))
         for s, policy in enumerate(policies)
     ]
     summary = summarise(per_seed)
     summary.update(
         run=str(args.run), source=source, episodes_per_seed=args.episodes, seed=args.seed
     )
-    for name in SUMMARY_NAMES.values():
+    for name in SUMMARY_METRICS:
         m = summary["metrics"][name]
         print(f"{name:>24}: {m['mean']:8.3f} ± {m['std']:.3f}")
     if args.out:

@@ -28,7 +28,7 @@ import envs
 from asap_jax.files import FileValidationError
 from envs.validation import NonFiniteLossError
 from experiments.pipeline import (
-    SUMMARY_NAMES,
+    SUMMARY_METRICS,
     RunDirError,
     build_context,
     interruption_message,
@@ -201,7 +201,7 @@ def print_table(summary: dict) -> None:
     table.add_column("metric")
     table.add_column("mean", justify="right")
     table.add_column("std", justify="right")
-    for name in SUMMARY_NAMES.values():
+    for name in SUMMARY_METRICS:
         m = summary["metrics"][name]
         table.add_row(name, f"{m['mean']:.3f}", f"{m['std']:.3f}")
     Console().print(table)

@@ -5,7 +5,7 @@ so the paper preset's critic pretraining (one buffer of 100 k transitions) needs
 final stage (3 seeds) 112 GiB. ``build_context`` calls ``check_needs`` before it writes
 ``config.json``, so a run that cannot fit is refused before any stage starts, with every
 stage's number. The replay sizes come from the same functions that size (and check) the
-buffers at construction (``asap_jax.train.replay_item_spec``,
+buffers at construction (``asap_jax.training.replay_item_spec``,
 ``asap_jax.agents.replay.replay_memory_bytes``).
 """
 

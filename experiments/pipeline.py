@@ -4,8 +4,8 @@ Stages (``experiments.stages``) and their artifacts in ``run_dir``:
 
     1 demos      demos.npz            expert demonstrations in control space
     2 recovery   recovered.npz        skill parameters θ of every T-step segment (D_θ)
-    3 actor      actor.msgpack        the actor pretrained on D_θ (+ actor_history.json)
-    4 critic     critic/, critic.msgpack  twin critics fitted with the actor frozen (D'_θ)
+    3 actor      actor_params/        the actor pretrained on D_θ (+ actor_history.json)
+    4 critic     critic/, critic_params/  twin critics fitted with the actor frozen (D'_θ)
     5 asap_rl    asap_rl/             SAC over skills from both pretrained networks
     6 evaluate   summary.json, learning_curves.png, episode_*.gif
 
@@ -44,11 +44,10 @@ from experiments import memory
 from experiments.artifacts import stage_finished
 from experiments.presets import PipelineConfig
 from experiments.stages import (
-    SUMMARY_NAMES,
+    SUMMARY_METRICS,
     Context,
     StageInterrupted,
     double_init,
-    evaluate_episodes,
     policy,
     record_episode,
     stage_actor,
@@ -62,13 +61,12 @@ from experiments.stages import (
 
 # Also the names ``experiments.evaluate`` takes from here.
 __all__ = [
-    "SUMMARY_NAMES",
+    "SUMMARY_METRICS",
     "Context",
     "RunDir",
     "RunDirError",
     "StageInterrupted",
     "build_context",
-    "evaluate_episodes",
     "interruption_message",
     "open_run_dir",
     "policy",
@@ -97,8 +95,10 @@ def work_in(run_dir: Path, spec_name: str = "config.json") -> list[str]:
         return []
     work = []
     for entry in sorted(run_dir.iterdir()):
-        if entry.name == spec_name or entry.name.endswith(".tmp"):
+        if entry.name == spec_name or entry.name.endswith(".tmp") or entry.name.startswith("."):
             continue
+        if ".orbax-checkpoint-tmp" in entry.name:
+            continue  # a save that was killed before it committed
         if entry.is_dir():
             if ckpt.list_checkpoints(entry / "checkpoints") or any(
                 p.name not in ("metrics.jsonl", "tb", "checkpoints") for p in entry.iterdir()

@@ -21,7 +21,7 @@ from asap_jax.experts import RuleExpertConfig
 from asap_jax.priors import ActorPretrainConfig
 from asap_jax.skill_env import REFERENCE_MAX_HORIZON
 from asap_jax.skills import RecoveryConfig
-from asap_jax.train import TrainConfig
+from asap_jax.training import TrainConfig
 from envs import validation
 
 PresetName = Literal["smoke", "cpu", "paper"]

@@ -192,13 +192,13 @@ def plot_suite(
     fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 3.6))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, (name, records) in enumerate(curves.items()):
-        rows = [r for r in records if r.get("eval/return_mean") is not None]
+        rows = [r for r in records if r.get("eval/return") is not None]
         if not rows:
             continue
         steps = np.asarray([r["env_steps"] for r in rows], np.float64) * horizon[name]
         out_stage = eliminated_at.get(name)
         for ax, metric in zip(axes, METRICS, strict=True):
-            key = "eval/return_mean" if metric == "return" else f"eval/{metric}"
+            key = f"eval/{metric}"
             vals = np.asarray(
                 [np.atleast_1d(np.asarray(r.get(key), np.float64)) for r in rows], np.float64
             )

@@ -2,8 +2,8 @@
 
     1 stage_demos     demos.npz            expert demonstrations in control space
     2 stage_recovery  recovered.npz        skill parameters θ of every T-step segment (D_θ)
-    3 stage_actor     actor.msgpack        the actor pretrained on D_θ (+ actor_history.json)
-    4 stage_critic    critic/, critic.msgpack  twin critics fitted with the actor frozen (D'_θ)
+    3 stage_actor     actor_params/        the actor pretrained on D_θ (+ actor_history.json)
+    4 stage_critic    critic/, critic_params/  twin critics fitted with the actor frozen (D'_θ)
     5 stage_rl        asap_rl/             SAC over skills from both pretrained networks
     6 stage_evaluate  summary.json, learning_curves.png, episode_*.gif
 
@@ -21,20 +21,20 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import envs
+from asap_jax import acting, skills
 from asap_jax import demos as demos_lib
-from asap_jax import skills
 from asap_jax.agents.sac import SAC, make_sac
 from asap_jax.files import FileValidationError, fingerprint, read_json
-from asap_jax.io import to_jsonable, write_bytes_atomic, write_json_atomic
+from asap_jax.io import to_jsonable, write_json_atomic
 from asap_jax.priors import pretrain_actor
 from asap_jax.skill_env import SkillEnv
-from asap_jax.train import TrainConfig, run
+from asap_jax.training import TrainConfig, run
+from envs.highway.env import METRIC_NAMES
 from experiments import report
 from experiments.artifacts import (
     demos_sections,
@@ -42,6 +42,7 @@ from experiments.artifacts import (
     read_recovered,
     recovery_sections,
     unfinished_chunks,
+    write_params,
     write_recovered,
 )
 from experiments.presets import PipelineConfig
@@ -108,8 +109,8 @@ class Context:
 
     @functools.cached_property
     def train_env(self) -> Any:
-        """The auto-resetting skill-space environment the trainers use (one object, so that
-        ``asap_jax.train.run`` reuses its compiled programs across calls)."""
+        """The auto-resetting skill-space environment the trainers use (one object, so that a
+        caller holding `asap_jax.training.Programs` built for it can reuse them)."""
         return envs.AutoResetWrapper(self.skill_env)
 
 
@@ -320,7 +321,7 @@ def demo_observations(ctx: Context, demos: demos_lib.Demonstrations, data: dict)
 
 def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> Any:
     """Stage 3: pretrain the actor on D_θ (paper Eq. 2)."""
-    path = ctx.run_dir / "actor.msgpack"
+    path = ctx.run_dir / "actor_params"
     ctx.stage, ctx.stage_dir = "actor pretraining", None
     template = fresh_actor(ctx, 3)
     if path.exists():
@@ -345,7 +346,7 @@ def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> An
         f"[3/6] actor pretraining: held-out NLL {history[0]['val_nll']:.3f} -> "
         f"{min(h['val_nll'] for h in history):.3f} over {len(history) - 1} epochs"
     )
-    write_bytes_atomic(path, flax.serialization.to_bytes(params))
+    write_params(path, params, "actor network")
     return params
 
 
@@ -357,9 +358,9 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
 
     Raises:
         StageInterrupted: training was stopped; its checkpoint is in ``critic/checkpoints``
-            and ``critic.msgpack`` is not written.
+            and ``critic_params`` is not written.
     """
-    path = ctx.run_dir / "critic.msgpack"
+    path = ctx.run_dir / "critic_params"
     cfg = ctx.config
     stage_dir = ctx.run_dir / "critic"
     ctx.stage, ctx.stage_dir = "critic pretraining", stage_dir
@@ -398,7 +399,7 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
     params = {"critic": state.agent.critic_params, "target": state.agent.target_critic_params}
     write_json_atomic(ctx.run_dir / "critic_history.json", history.records)
     # Written last: its presence marks the stage as finished.
-    write_bytes_atomic(path, flax.serialization.to_bytes(params))
+    write_params(path, params, "critic networks")
     return params["critic"], params["target"]
 
 
@@ -418,7 +419,7 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
 
     Returns:
         ``(actor_params, history_records)``: the final actors (leading seed axis) and the
-        per-chunk records. A finished stage is cached in ``<name>/final.msgpack`` and
+        per-chunk records. A finished stage is cached in ``<name>/final_params`` and
         ``<name>/history.json``; an interrupted one resumes from its checkpoints.
 
     Raises:
@@ -426,7 +427,7 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
     """
     cfg = ctx.config
     seeds = rl_seeds(cfg)
-    final_path = ctx.run_dir / name / "final.msgpack"
+    final_path = ctx.run_dir / name / "final_params"
     history_path = ctx.run_dir / name / "history.json"
     template = jax.vmap(lambda k: ctx.sac.init(k).actor_params)(
         jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
@@ -465,69 +466,25 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
     )
     write_json_atomic(history_path, history.records)
     # Written last: with history.json, its presence marks the stage as finished.
-    write_bytes_atomic(final_path, flax.serialization.to_bytes(state.agent.actor_params))
+    write_params(final_path, state.agent.actor_params, f"{name} actor networks")
     return state.agent.actor_params, history.records
 
 
 # ---------------------------------------------------------------------------------- evaluation
 
 
-def evaluate_episodes(
-    skill_env: SkillEnv,
-    env_params: Any,
-    act: Callable,
-    actor_params: Any,
-    key: jax.Array,
-    num_episodes: int,
-    max_decisions: int,
-) -> dict[str, np.ndarray]:
-    """Per-episode results of ``num_episodes`` fresh episodes of the deterministic policy.
-
-    One jitted scan over vmapped episodes; the actor parameters are traced, so every seed and
-    every checkpoint of one agent reuses one compiled program. Episodes that have not ended
-    after ``max_decisions`` skills count as they stand.
-
-    Args:
-        skill_env, env_params: the skill-space environment (not auto-resetting).
-        act: ``act(actor_params, obs, key, deterministic) -> actions`` (e.g. ``sac.act``).
-        actor_params: the actor's parameters.
-        key: PRNG key of the episodes.
-        num_episodes, max_decisions: static sizes.
-
-    Returns:
-        Host arrays (num_episodes,): ``return``, every env metric, and ``decisions``.
-    """
-    return jax.device_get(
-        _evaluate(skill_env, env_params, act, actor_params, key, num_episodes, max_decisions)
+def evaluator_of(ctx: Context) -> Callable[[Any, jax.Array], dict[str, np.ndarray]]:
+    """The held-out evaluator of the pipeline's deterministic actor: ``(actor_params, key) ->
+    per-episode host arrays`` of `asap_jax.acting.evaluate` on the (non-resetting) skill env,
+    ``eval_episodes`` episodes of at most ``eval_max_decisions`` skills, compiled once."""
+    cfg = ctx.config
+    return acting.make_evaluator(
+        ctx.skill_env,
+        ctx.env_params,
+        lambda params, obs, key: ctx.sac.act(params, obs, key, True),
+        cfg.eval_episodes,
+        cfg.eval_max_decisions,
     )
-
-
-def _evaluate(skill_env, env_params, act, actor_params, key, num_episodes, max_decisions):
-    reset_key, run_key = jax.random.split(key)
-    obs, state = jax.vmap(skill_env.reset, in_axes=(0, None))(
-        jax.random.split(reset_key, num_episodes), env_params
-    )
-
-    def body(carry, k):
-        obs, state, total, count = carry
-        act_key, step_key = jax.random.split(k)
-        active = ~state.done
-        actions = act(actor_params, obs, act_key, True)
-        obs, state, reward, *_ = jax.vmap(skill_env.step, in_axes=(0, 0, 0, None))(
-            jax.random.split(step_key, num_episodes), state, actions, env_params
-        )
-        return (obs, state, total + reward, count + active), None
-
-    zeros = jnp.zeros((num_episodes,))
-    (_, state, total, count), _ = jax.lax.scan(
-        body, (obs, state, zeros, zeros), jax.random.split(run_key, max_decisions)
-    )
-    out = {"return": total, "decisions": count}
-    out.update(jax.vmap(skill_env.env.metrics)(state))
-    return out
-
-
-_evaluate = jax.jit(_evaluate, static_argnums=(0, 2, 5, 6))
 
 
 def record_episode(
@@ -594,20 +551,12 @@ def stage_evaluate(
     per_seed = []
     key = jax.random.PRNGKey(cfg.seed + 10_000)  # seeds no training stage uses
 
+    evaluator = evaluator_of(ctx)
+
     def evaluate_all():
         for s in range(cfg.num_seeds):
             params = jax.tree_util.tree_map(lambda x, s=s: x[s], actor_params)
-            per_seed.append(
-                evaluate_episodes(
-                    ctx.skill_env,
-                    ctx.env_params,
-                    ctx.sac.act,
-                    params,
-                    jax.random.fold_in(key, s),
-                    cfg.eval_episodes,
-                    cfg.eval_max_decisions,
-                )
-            )
+            per_seed.append(evaluator(params, jax.random.fold_in(key, s)))
 
     _timed(ctx, "evaluate", evaluate_all)
     summary = summarise(per_seed)
@@ -644,28 +593,26 @@ def stage_evaluate(
     return summary
 
 
-SUMMARY_NAMES = {
-    "return": "episode_reward",
-    "success": "success_rate",
-    "road_completion": "road_completion",
-    "collision": "collision_rate",
-    "passed_cars": "passed_cars_per_episode",
-    "timeout": "timeout_rate",
-    "mean_speed": "mean_speed_mps",
-}
+# What summary.json reports, in `asap_jax.acting`'s names (the one vocabulary of the training
+# logs, the comparison and the reports).
+SUMMARY_METRICS = ("return", *METRIC_NAMES, "length", "ended")
 
 
 def summarise(per_seed: list[dict[str, np.ndarray]]) -> dict[str, Any]:
-    """Mean and std over all evaluation episodes of all seeds, plus per-seed means."""
+    """Mean and std over all evaluation episodes of all seeds, plus per-seed means.
+
+    Args:
+        per_seed: one `asap_jax.acting.evaluate` result (per-episode arrays) per seed.
+    """
     out: dict[str, Any] = {"metrics": {}, "per_seed": []}
-    for key, name in SUMMARY_NAMES.items():
-        values = np.concatenate([np.asarray(r[key], np.float64) for r in per_seed])
-        seed_means = [float(np.mean(r[key])) for r in per_seed]
+    for name in SUMMARY_METRICS:
+        values = np.concatenate([np.asarray(r[name], np.float64) for r in per_seed])
+        seed_means = [float(np.mean(r[name])) for r in per_seed]
         out["metrics"][name] = {
             "mean": float(values.mean()),
             "std": float(values.std()),
             "std_over_seeds": float(np.std(seed_means)),
         }
     for r in per_seed:
-        out["per_seed"].append({name: float(np.mean(r[k])) for k, name in SUMMARY_NAMES.items()})
+        out["per_seed"].append({name: float(np.mean(r[name])) for name in SUMMARY_METRICS})
     return out

@@ -20,7 +20,7 @@ import typing
 from typing import Literal
 
 from asap_jax.agents.ppo import PPOConfig
-from asap_jax.train import TrainConfig
+from asap_jax.training import TrainConfig
 from envs import validation
 from experiments.presets import PipelineConfig, preset
 

@@ -20,7 +20,7 @@ from asap_jax.agents.sac import SACConfig
 from asap_jax.experts import RuleExpertConfig
 from asap_jax.priors import ActorPretrainConfig
 from asap_jax.skills import RecoveryConfig, SkillSpace
-from asap_jax.train import TrainConfig, check_chunk_metrics
+from asap_jax.training import TrainConfig, check_chunk_metrics
 from envs import validation
 from envs.highway.config import BEVConfig, EnvParams, HighwayConfig, validate_params
 from experiments import highway

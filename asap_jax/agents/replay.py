@@ -3,7 +3,7 @@
 Every leaf keeps its dtype (uint8 BEV images stay uint8) and gets a leading `capacity` axis.
 Items are whole transitions (obs and next_obs both stored, like flashbax's item buffer): simple
 and fast to index, at 2× the observation memory of a flat buffer. For large image observations
-use the compact mode of the trainer (`asap_jax.train.CompactReplay`): the items are then scenes,
+use the compact mode of the trainer (`asap_jax.training.CompactReplay`): the items are then scenes,
 re-rendered at sample time.
 
 Sampling is uniform with replacement over the filled part (the release samples without

@@ -3,27 +3,12 @@
 import dataclasses
 import json
 
-import jax
 import numpy as np
 import pytest
 
 from experiments import compare, report, suites
 from experiments.pipeline import RunDirError
 from experiments.presets import preset
-
-
-@pytest.fixture(scope="module", autouse=True)
-def compile_cache(request, tmp_path_factory):
-    """A persistent XLA cache under .pytest_cache: the smoke runs compile about twenty programs,
-    which dominates their time; later sessions load them. Takes effect only when nothing was
-    compiled earlier in the process (this module run alone)."""
-    previous = jax.config.jax_compilation_cache_dir
-    cache = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
-    path = cache.mkdir("xla-compare") if cache else tmp_path_factory.mktemp("xla")
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    yield
-    jax.config.update("jax_compilation_cache_dir", previous)
-
 
 # ----------------------------------------------------------------------------- pure helpers
 
@@ -185,15 +170,15 @@ def test_every_method_trains_and_is_evaluated_on_equal_simulation_steps(every_me
 def test_priors_are_built_once_and_shared(every_method):
     out_dir, _, lines = every_method
     assert sum(line.startswith("priors for T=10") for line in lines) == 1
-    for name in ("demos.npz", "recovered.npz", "actor.msgpack", "critic.msgpack"):
-        assert (out_dir / "priors" / name).is_file(), name
+    for name in ("demos.npz", "recovered.npz", "actor_params", "critic_params"):
+        assert (out_dir / "priors" / name).exists(), name
 
 
 def test_bc_is_a_flat_curve_without_updates(every_method):
     _, payload, _ = every_method
     bc = payload["methods"]["bc"]
     assert bc["updates_per_seed"] == 0
-    rewards = [r["eval/return_mean"] for r in bc["records"]]
+    rewards = [r["eval/return"] for r in bc["records"]]
     assert rewards and all(r == rewards[0] for r in rewards)
 
 
@@ -249,4 +234,4 @@ def test_skill_length_ablation_runs_with_its_own_priors(tmp_path, horizon):
     result = payload["methods"][method.name]
     assert result["horizon"] == horizon
     assert result["sim_steps_per_seed"] == suites.budget("smoke").sim_steps_per_chunk
-    assert (tmp_path / f"priors-T{horizon}" / "critic.msgpack").is_file()
+    assert (tmp_path / f"priors-T{horizon}" / "critic_params").is_dir()

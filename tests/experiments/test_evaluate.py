@@ -66,4 +66,4 @@ def test_a_checkpoint_its_final_actors_and_an_exported_policy_evaluate_alike(tmp
     assert summary("--source", "final")["per_seed"] == from_checkpoint["per_seed"]
     exported = summary("--policy", str(tmp_path / "policies" / "seed_0"))
     assert exported["per_seed"] == from_checkpoint["per_seed"][:1]
-    assert "episode_reward" in capsys.readouterr().out
+    assert "success" in capsys.readouterr().out

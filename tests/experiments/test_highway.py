@@ -8,7 +8,6 @@ import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
-import flax.serialization
 import jax
 import numpy as np
 import pytest
@@ -17,13 +16,13 @@ from asap_jax import checkpoint as ckpt
 from asap_jax.agents.sac import make_sac
 from asap_jax.files import FileValidationError
 from asap_jax.io import write_json_atomic
-from asap_jax.train import History
+from asap_jax.training import History
 from experiments import highway, stages
 from experiments.artifacts import read_params, recovery_sections, write_recovered
 from experiments.pipeline import RunDirError, build_context
 from experiments.presets import preset
 from experiments.stages import (
-    SUMMARY_NAMES,
+    SUMMARY_METRICS,
     StageInterrupted,
     double_init,
     stage_demos,
@@ -46,24 +45,24 @@ def test_smoke_pipeline_writes_every_artifact(smoke_run):
         "config.json",
         "demos.npz",
         "recovered.npz",
-        "actor.msgpack",
-        "critic.msgpack",
         "summary.json",
         "learning_curves.png",
         "episode_0.gif",
         "recovery_stats.json",
     ):
         assert (smoke_run / name).is_file(), name
+    for name in ("actor_params", "critic_params", "asap_rl/final_params"):
+        assert (smoke_run / name / "commit_success.txt").is_file(), name
     assert any((smoke_run / "asap_rl" / "checkpoints").iterdir())
     assert (smoke_run / "asap_rl" / "metrics.jsonl").is_file()
 
 
 def test_summary_has_every_metric_with_mean_and_std(smoke_run):
     summary = json.loads((smoke_run / "summary.json").read_text())
-    for name in SUMMARY_NAMES.values():
+    for name in SUMMARY_METRICS:
         m = summary["metrics"][name]
         assert np.isfinite(m["mean"]) and np.isfinite(m["std"]), name
-    assert 0.0 <= summary["metrics"]["success_rate"]["mean"] <= 1.0
+    assert 0.0 <= summary["metrics"]["success"]["mean"] <= 1.0
     assert summary["num_seeds"] == 2 and len(summary["per_seed"]) == 2
     for stage in (
         "demos",
@@ -88,9 +87,9 @@ def test_double_initialisation_loads_both_pretrained_networks(smoke_run):
         preset("smoke"), smoke_run, resume=True, progress=False, log=lambda *_: None
     )
     fresh = ctx.sac.init(jax.random.PRNGKey(123))
-    actor = read_params(smoke_run / "actor.msgpack", fresh.actor_params)
+    actor = read_params(smoke_run / "actor_params", fresh.actor_params)
     critics = read_params(
-        smoke_run / "critic.msgpack",
+        smoke_run / "critic_params",
         {"critic": fresh.critic_params, "target": fresh.target_critic_params},
     )
     state = double_init(ctx, actor, critics["critic"], critics["target"])
@@ -169,7 +168,7 @@ def smoke_ctx(smoke_run):
 
 
 def _fake_run(calls, interrupted_in=()):
-    """Stands in for ``asap_jax.train.run``: no training; the stage whose folder is named in
+    """Stands in for ``asap_jax.training.run``: no training; the stage whose folder is named in
     ``interrupted_in`` reads as stopped by SIGINT (its checkpoint saved), the others finish
     with the state they started from."""
 
@@ -193,8 +192,9 @@ def test_an_interrupted_critic_stage_writes_no_artifact_exits_130_and_resume_con
 ):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    for name in ("demos.npz", "recovered.npz", "actor.msgpack"):
+    for name in ("demos.npz", "recovered.npz"):
         shutil.copy(smoke_run / name, run_dir / name)
+    shutil.copytree(smoke_run / "actor_params", run_dir / "actor_params")
     args = ["--preset", "smoke", "--run-dir", str(run_dir), "--no-progress"]
     args += ["--critic-updates", "250"]  # 3 chunks of 100 updates
     calls = []
@@ -203,11 +203,11 @@ def test_an_interrupted_critic_stage_writes_no_artifact_exits_130_and_resume_con
     err = capsys.readouterr().err
     ckpt_dir = run_dir / "critic" / "checkpoints"
     assert f"interrupted during critic pretraining; checkpoint saved in {ckpt_dir}; rerun " in err
-    assert not (run_dir / "critic.msgpack").exists()
+    assert not (run_dir / "critic_params").exists()
 
     # What the old code left: the artifact of an interrupted stage beside a checkpoint of 1 of
     # its 3 chunks. --resume must continue the training, not trust the artifact.
-    shutil.copy(smoke_run / "critic.msgpack", run_dir / "critic.msgpack")
+    shutil.copytree(smoke_run / "critic_params", run_dir / "critic_params")
     _fake_checkpoint(ckpt_dir, chunks=1)
     calls.clear()
     monkeypatch.setattr(stages, "run", _fake_run(calls, interrupted_in=("asap_rl",)))
@@ -217,12 +217,16 @@ def test_an_interrupted_critic_stage_writes_no_artifact_exits_130_and_resume_con
     assert "interrupted during asap_rl" in captured.err
     critic_call, rl_call = calls
     assert critic_call["resume"] and Path(critic_call["run_dir"]) == run_dir / "critic"
-    saved = flax.serialization.msgpack_restore((run_dir / "critic.msgpack").read_bytes())
+    init = critic_call["init_state"]
+    saved = read_params(
+        run_dir / "critic_params",
+        {"critic": init.critic_params, "target": init.target_critic_params},
+    )
     np.testing.assert_array_equal(
         jax.tree_util.tree_leaves(saved["critic"])[0],
-        jax.tree_util.tree_leaves(critic_call["init_state"].critic_params)[0],
+        jax.tree_util.tree_leaves(init.critic_params)[0],
     )
-    assert not (run_dir / "asap_rl" / "final.msgpack").exists()
+    assert not (run_dir / "asap_rl" / "final_params").exists()
 
 
 def test_an_interrupted_rl_expert_writes_no_demonstrations(tmp_path, monkeypatch):
@@ -271,23 +275,24 @@ def test_network_files_are_validated_against_this_runs_networks(smoke_ctx, smoke
     sac = smoke_ctx.sac
     wide_cfg = dataclasses.replace(sac.config, hidden_sizes=(64, 64))
     wide = make_sac(wide_cfg, sac.obs_shape, sac.obs_dtype, sac.action_size)
-    with pytest.raises(
-        FileValidationError, match=r"actor\.msgpack: leaf .*network width 32 but this run's"
-    ):
+    with pytest.raises(FileValidationError, match=r"actor_params.*network width 32 but this run's"):
         read_params(
-            smoke_run / "actor.msgpack",
+            smoke_run / "actor_params",
             jax.eval_shape(wide.init, jax.random.PRNGKey(0)).actor_params,
         )
     template = jax.eval_shape(sac.init, jax.random.PRNGKey(0)).actor_params
-    bad_files = {
-        "empty": b"",
-        "truncated": (smoke_run / "actor.msgpack").read_bytes()[:100],
-        "garbage": b"\xc1\xff not msgpack",
-        "list": flax.serialization.msgpack_serialize([1, 2]),
-    }
-    for name, data in bad_files.items():
-        bad = tmp_path / f"{name}.msgpack"
-        bad.write_bytes(data)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    a_file = tmp_path / "a_file"
+    a_file.write_bytes(b"\xc1\xff not a network")
+    truncated = tmp_path / "truncated"
+    shutil.copytree(smoke_run / "actor_params", truncated)
+    for data in truncated.rglob("*"):
+        if data.is_file() and data.name != "commit_success.txt" and data.stat().st_size > 64:
+            data.write_bytes(data.read_bytes()[:32])
+    foreign = tmp_path / "foreign"
+    shutil.copytree(smoke_run / "asap_rl" / "checkpoints", foreign)
+    for bad in (empty, a_file, truncated, foreign, tmp_path / "missing"):
         with pytest.raises(FileValidationError, match=re.escape(str(bad))):
             read_params(bad, template)
 
