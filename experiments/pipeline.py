@@ -44,20 +44,17 @@ from experiments import memory
 from experiments.artifacts import stage_finished
 from experiments.presets import PipelineConfig
 from experiments.stages import (
-    SUMMARY_METRICS,
     Context,
     StageInterrupted,
     double_init,
     policy,
-    record_episode,
     stage_actor,
     stage_critic,
     stage_demos,
-    stage_evaluate,
     stage_recovery,
     stage_rl,
-    summarise,
 )
+from experiments.summary import SUMMARY_METRICS, record_episode, stage_evaluate, summarise
 
 # Also the names ``experiments.evaluate`` takes from here.
 __all__ = [

@@ -5,7 +5,7 @@
     3 stage_actor     actor_params/        the actor pretrained on D_θ (+ actor_history.json)
     4 stage_critic    critic/, critic_params/  twin critics fitted with the actor frozen (D'_θ)
     5 stage_rl        asap_rl/             SAC over skills from both pretrained networks
-    6 stage_evaluate  summary.json, learning_curves.png, episode_*.gif
+    6 stage_evaluate  summary.json, learning_curves.png, episode_*.gif (experiments.summary)
 
 Each stage takes the run's ``Context``, returns its result and skips the work when its artifact
 is already there (validated by ``experiments.artifacts``). A training stage stopped by
@@ -26,16 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from asap_jax import acting, skills
 from asap_jax import demos as demos_lib
+from asap_jax import skills
 from asap_jax.agents.sac import SAC, make_sac
-from asap_jax.files import FileValidationError, fingerprint, read_json
+from asap_jax.files import FileValidationError, read_json
 from asap_jax.io import to_jsonable, write_json_atomic
 from asap_jax.priors import pretrain_actor
 from asap_jax.skill_env import SkillEnv
 from asap_jax.training import TrainConfig, run
-from envs.highway.env import METRIC_NAMES
-from experiments import report
 from experiments.artifacts import (
     demos_sections,
     read_params,
@@ -114,7 +112,7 @@ class Context:
         return envs.AutoResetWrapper(self.skill_env)
 
 
-def _timed(ctx: Context, stage: str, fn: Callable[[], Any]) -> Any:
+def timed(ctx: Context, stage: str, fn: Callable[[], Any]) -> Any:
     start = time.perf_counter()
     out = fn()
     ctx.timings[stage] = ctx.timings.get(stage, 0.0) + time.perf_counter() - start
@@ -203,7 +201,7 @@ def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
             max_decisions=-(-cfg.demo_max_steps // cfg.horizon),
         )
 
-    demos = _timed(ctx, "demos", collect)
+    demos = timed(ctx, "demos", collect)
     demos.metadata.update(
         env=to_jsonable(cfg.env), env_params=to_jsonable(cfg.env_params), seed=cfg.seed + 1
     )
@@ -281,7 +279,7 @@ def stage_recovery(ctx: Context, demos: demos_lib.Demonstrations) -> dict[str, n
             "error": np.concatenate(errors).astype(np.float32),
         }
 
-    data = _timed(ctx, "recovery", recover_all)
+    data = timed(ctx, "recovery", recover_all)
     err = data["error"]
     stats = {
         "segments": len(err),
@@ -340,7 +338,7 @@ def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> An
             ctx.config.actor_pretrain,
         )
 
-    params, history = _timed(ctx, "actor_pretrain", train)
+    params, history = timed(ctx, "actor_pretrain", train)
     write_json_atomic(ctx.run_dir / "actor_history.json", history)
     ctx.log(
         f"[3/6] actor pretraining: held-out NLL {history[0]['val_nll']:.3f} -> "
@@ -389,7 +387,7 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
             progress=ctx.progress,
         )
 
-    state, history = _timed(ctx, "critic_pretrain", train)
+    state, history = timed(ctx, "critic_pretrain", train)
     if history.interrupted:
         raise StageInterrupted("critic pretraining", stage_dir / "checkpoints")
     losses = [r.get("train/critic_loss") for r in history.records]
@@ -457,7 +455,7 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
             progress=ctx.progress,
         )
 
-    state, history = _timed(ctx, name, train)
+    state, history = timed(ctx, name, train)
     if history.interrupted:
         raise StageInterrupted(name, ctx.run_dir / name / "checkpoints")
     ctx.log(
@@ -468,151 +466,3 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
     # Written last: with history.json, its presence marks the stage as finished.
     write_params(final_path, state.agent.actor_params, f"{name} actor networks")
     return state.agent.actor_params, history.records
-
-
-# ---------------------------------------------------------------------------------- evaluation
-
-
-def evaluator_of(ctx: Context) -> Callable[[Any, jax.Array], dict[str, np.ndarray]]:
-    """The held-out evaluator of the pipeline's deterministic actor: ``(actor_params, key) ->
-    per-episode host arrays`` of `asap_jax.acting.evaluate` on the (non-resetting) skill env,
-    ``eval_episodes`` episodes of at most ``eval_max_decisions`` skills, compiled once."""
-    cfg = ctx.config
-    return acting.make_evaluator(
-        ctx.skill_env,
-        ctx.env_params,
-        lambda params, obs, key: ctx.sac.act(params, obs, key, True),
-        cfg.eval_episodes,
-        cfg.eval_max_decisions,
-    )
-
-
-def record_episode(
-    skill_env: SkillEnv, env_params: Any, policy_fn: Callable, key: jax.Array, max_decisions: int
-) -> list[np.ndarray]:
-    """RGB frames of one episode, one per skill, with the planned skill drawn (paper Fig. 6)."""
-    from envs.render import render_rgb
-
-    @jax.jit
-    def rollout(key):
-        reset_key, run_key = jax.random.split(key)
-        obs, state = skill_env.reset(reset_key, env_params)
-
-        def body(carry, k):
-            obs, state = carry
-            act_key, step_key = jax.random.split(k)
-            action = policy_fn(obs[None], act_key)[0]
-            plan, _ = skill_env.plan(state, action)
-            nxt_obs, nxt, *_ = skill_env.step(step_key, state, action, env_params)
-            return (nxt_obs, nxt), (state, plan)
-
-        _, (states, plans) = jax.lax.scan(
-            body, (obs, state), jax.random.split(run_key, max_decisions)
-        )
-        return states, plans
-
-    states, plans = rollout(key)
-    draw = jax.jit(lambda s, p: render_rgb(skill_env.config, s, trajectory=p))
-    frames = []
-    done = np.asarray(states.done)
-    for i in range(max_decisions):
-        scene = jax.tree_util.tree_map(lambda x, i=i: x[i], states)
-        frames.append(np.asarray(draw(scene, plans[i])))
-        if done[i]:
-            break
-    return frames
-
-
-def stage_evaluate(
-    ctx: Context, actor_params: Any, records: list[dict] | None, name: str = "asap_rl"
-) -> dict:
-    """Stage 6: held-out evaluation, summary.json, learning curves and a GIF (cached)."""
-    cfg = ctx.config
-    summary_path = ctx.run_dir / "summary.json"
-    ctx.stage, ctx.stage_dir = "evaluation", None
-    config_fp = fingerprint(to_jsonable(cfg))
-    if summary_path.exists():
-        summary = read_json(summary_path, dict)
-        if "metrics" not in summary:
-            raise FileValidationError(
-                f"{summary_path} holds no metrics: it is not a summary of this pipeline; "
-                "delete it to evaluate again."
-            )
-        if summary.get("config_fingerprint") != config_fp:
-            older = "config_fingerprint" not in summary
-            raise FileValidationError(
-                f"{summary_path} was "
-                + ("written by an older version of asap-jax" if older else "made by another run")
-                + f" (configuration fingerprint {summary.get('config_fingerprint')!r}, this run "
-                f"{config_fp!r}); delete it to evaluate again."
-            )
-        ctx.log("[6/6] evaluation: cached summary.json")
-        return summary
-    per_seed = []
-    key = jax.random.PRNGKey(cfg.seed + 10_000)  # seeds no training stage uses
-
-    evaluator = evaluator_of(ctx)
-
-    def evaluate_all():
-        for s in range(cfg.num_seeds):
-            params = jax.tree_util.tree_map(lambda x, s=s: x[s], actor_params)
-            per_seed.append(evaluator(params, jax.random.fold_in(key, s)))
-
-    _timed(ctx, "evaluate", evaluate_all)
-    summary = summarise(per_seed)
-    summary.update(
-        preset=cfg.preset,
-        method=name,
-        config_fingerprint=config_fp,
-        eval_episodes_per_seed=cfg.eval_episodes,
-        num_seeds=cfg.num_seeds,
-        wall_clock_s={**ctx.timings, "total": sum(ctx.timings.values())},
-    )
-    for extra in ("recovery_stats.json",):
-        p = ctx.run_dir / extra
-        if p.exists():
-            summary[extra.removesuffix(".json")] = read_json(p, dict)
-    if records:
-        report.plot_suite(
-            {name: records}, ctx.run_dir / "learning_curves.png", horizon={name: cfg.horizon}
-        )
-    for g in range(cfg.gif_episodes):
-        params = jax.tree_util.tree_map(lambda x: x[0], actor_params)
-        frames = record_episode(
-            ctx.skill_env,
-            ctx.env_params,
-            policy(ctx.sac, params, True),
-            jax.random.fold_in(key, 1000 + g),
-            cfg.eval_max_decisions,
-        )
-        from envs.render import write_episode_gif
-
-        write_episode_gif(frames, ctx.run_dir / f"episode_{g}.gif", fps=4)
-    # Written last: its presence marks the whole pipeline as finished.
-    write_json_atomic(summary_path, summary)
-    return summary
-
-
-# What summary.json reports, in `asap_jax.acting`'s names (the one vocabulary of the training
-# logs, the comparison and the reports).
-SUMMARY_METRICS = ("return", *METRIC_NAMES, "length", "ended")
-
-
-def summarise(per_seed: list[dict[str, np.ndarray]]) -> dict[str, Any]:
-    """Mean and std over all evaluation episodes of all seeds, plus per-seed means.
-
-    Args:
-        per_seed: one `asap_jax.acting.evaluate` result (per-episode arrays) per seed.
-    """
-    out: dict[str, Any] = {"metrics": {}, "per_seed": []}
-    for name in SUMMARY_METRICS:
-        values = np.concatenate([np.asarray(r[name], np.float64) for r in per_seed])
-        seed_means = [float(np.mean(r[name])) for r in per_seed]
-        out["metrics"][name] = {
-            "mean": float(values.mean()),
-            "std": float(values.std()),
-            "std_over_seeds": float(np.std(seed_means)),
-        }
-    for r in per_seed:
-        out["per_seed"].append({name: float(np.mean(r[name])) for name in SUMMARY_METRICS})
-    return out

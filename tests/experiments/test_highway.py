@@ -22,14 +22,13 @@ from experiments.artifacts import read_params, recovery_sections, write_recovere
 from experiments.pipeline import RunDirError, build_context
 from experiments.presets import preset
 from experiments.stages import (
-    SUMMARY_METRICS,
     StageInterrupted,
     double_init,
     stage_demos,
-    stage_evaluate,
     stage_recovery,
     stage_rl,
 )
+from experiments.summary import SUMMARY_METRICS, stage_evaluate
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import envs
 from asap_jax import acting
 from asap_jax.skill_env import SkillEnv
-from experiments import arena, report, stages
+from experiments import arena, report, summary
 
 
 def test_the_pipeline_the_comparison_and_the_reports_use_the_evaluators_names():
@@ -20,7 +20,7 @@ def test_the_pipeline_the_comparison_and_the_reports_use_the_evaluators_names():
     )
     names = set(per_episode)
     assert names == {*acting.EPISODE_NAMES, *envs.highway.env.METRIC_NAMES}
-    assert set(stages.SUMMARY_METRICS) == names  # summary.json
+    assert set(summary.SUMMARY_METRICS) == names  # summary.json
     assert set(report.METRIC_TITLES) <= names and set(report.METRICS) <= names
     assert set(arena.FINAL_METRICS) <= names  # the comparison's final.json
     logged = jax.eval_shape(acting.summarise_episodes, per_episode)  # eval/<name> in training
