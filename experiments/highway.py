@@ -18,13 +18,17 @@ import dataclasses
 import io
 import sys
 import time
+import traceback
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import Annotated
 
 import jax
 import tyro
 
+import asap_jax
 import envs
+import experiments
 from asap_jax.files import FileValidationError
 from envs.validation import NonFiniteLossError
 from experiments.pipeline import (
@@ -138,11 +142,21 @@ def _setting_errors_raised() -> Iterator[None]:
         cause = exit_.__context__
         while cause is not None and not isinstance(cause, ValueError):
             cause = cause.__cause__ or cause.__context__
-        if cause is not None:
+        if cause is not None and _raised_by_a_config(cause):
             raise cause from None
+        # A value the parser itself cannot read (e.g. "abc" for an int): its message names
+        # the flag.
         sys.stderr.write(captured.getvalue())
         raise
     sys.stderr.write(captured.getvalue())
+
+
+def _raised_by_a_config(err: BaseException) -> bool:
+    """Whether ``err`` was raised by this project's validation (a config's ``__post_init__``),
+    not by the parser converting a string."""
+    roots = {Path(m.__file__).resolve().parent for m in (envs, asap_jax, experiments)}
+    frames = traceback.extract_tb(err.__traceback__)
+    return any(any(r in Path(f.filename).resolve().parents for r in roots) for f in frames)
 
 
 def parse_args(argv: Sequence[str] | None = None) -> HighwayCommand:

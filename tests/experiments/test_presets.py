@@ -171,6 +171,12 @@ def test_bad_command_lines_exit_with_the_parsers_message(capsys):
     with pytest.raises(SystemExit):
         highway.parse_args(["--train.no-such-setting", "1"])
     assert "no-such-setting" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:  # a value the parser cannot read names its flag
+        highway.parse_args(["--train.batch-size", "abc"])
+    assert info.value.code == 2
+    assert "--train.batch-size" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=r"TrainConfig.batch_size must be an integer >= 1"):
+        highway.parse_args(["--train.batch-size", "-3"])  # a readable value the config refuses
 
 
 # ------------------------------------------------------------------------ the run directory
