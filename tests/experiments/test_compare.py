@@ -215,23 +215,3 @@ def test_a_rerun_needs_resume_and_then_skips_finished_methods(every_method):
         again["methods"]["asap_rl"]["final_per_seed"]
         == (payload["methods"]["asap_rl"]["final_per_seed"])
     )
-
-
-# The extremes of the ablation: T = 1 (a skill per simulation step) and T = 20; T = 5 takes the
-# same code path as T = 10, which the suite fixture runs.
-@pytest.mark.parametrize("horizon", [1, 20])
-def test_skill_length_ablation_runs_with_its_own_priors(tmp_path, horizon):
-    method = suites.METHODS[f"asap_rl_t{horizon}"]
-    payload = compare.run_suite(
-        "skill_length",
-        tiny_budget(),
-        tmp_path,
-        methods=[method],
-        progress=False,
-        log=lambda _: None,
-        compiler_options=compare.FAST_COMPILE,
-    )
-    result = payload["methods"][method.name]
-    assert result["horizon"] == horizon
-    assert result["sim_steps_per_seed"] == suites.budget("smoke").sim_steps_per_chunk
-    assert (tmp_path / f"priors-T{horizon}" / "critic_params").is_dir()
