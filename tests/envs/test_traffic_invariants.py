@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 import envs
+from asap_jax.testing.fakes import FAST_COMPILE, fast_jit
 from benchmarks.fuzz_traffic import make_chunk, zero_totals
 from envs import spawn, traffic
 from envs.highway.config import HighwayConfig, default_params
 from envs.highway.state import Traffic
 from envs.invariants import scene_violations
 from envs.road import Road
-from tests.asap_jax.agents.toy_env import FAST_COMPILE, fast_jit
 
 CONFIG = HighwayConfig(num_blocks=2, max_vehicles=40)
 
