@@ -59,7 +59,7 @@ def render_map_rgb(
     Returns:
         (H, W, 3) uint8 image; row 0 is the map's top (largest y).
     """
-    lanes = raster._map_lanes(maps_or_bank, map_id)
+    lanes = raster.map_lanes(maps_or_bank, map_id)
     lo, hi = raster.map_extent(lanes, margin_m)
     w, h = (int(v) for v in np.ceil((hi - lo) / resolution_m_per_px))
     out = raster.rasterize_lanes(lanes, lo, (h, w), resolution_m_per_px, line_width_m)

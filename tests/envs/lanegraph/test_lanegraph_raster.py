@@ -120,7 +120,7 @@ def test_route_fill_only_on_route_roads(scene):
     res = images.resolution
     unused_exit_seen = False
     for i, m in enumerate(maps):
-        lanes = lr._map_lanes(bank, i)
+        lanes = lr.map_lanes(bank, i)
 
         def bits_at(points, i=i):
             idx = np.floor((points - origin[i]) / res).astype(np.int64)
@@ -129,7 +129,7 @@ def test_route_fill_only_on_route_roads(scene):
         def inside_any(points, which, lanes=lanes):
             hit = np.zeros(len(points), bool)
             for j in np.flatnonzero(which):
-                inside, _ = lr.lane_marks_xp(np, *[lanes[k][j] for k in lr._LANE_ARGS], points)
+                inside, _ = lr.lane_marks_xp(np, *[lanes[k][j] for k in lr.LANE_ARGS], points)
                 hit |= inside
             return hit
 
