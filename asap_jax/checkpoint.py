@@ -367,6 +367,9 @@ def save_params(
     json.dumps(meta)
     if tree_io.is_primary():
         path.parent.mkdir(parents=True, exist_ok=True)
+        # What a save of this path killed before its commit left (never a network).
+        for stale in path.parent.glob(f"{path.name}.orbax-checkpoint-tmp-*"):
+            tree_io.remove(stale)
     with (
         tree_io.vacated(path) as replaced,
         ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ck,

@@ -22,10 +22,7 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
-
-from asap_jax.types import PyTree
 
 # Everything a corrupt, truncated or foreign file can make a parser raise.
 READ_ERRORS = (
@@ -140,16 +137,6 @@ def _shape(x: Any) -> tuple[int, ...]:
 
 def _leaf_text(x: Any) -> str:
     return f"{np.dtype(x.dtype)}{list(_shape(x))}"
-
-
-def check_tree(saved: PyTree, template: PyTree, *, path: str | os.PathLike, what: str) -> None:
-    """Raises FileValidationError at the first leaf where ``saved`` and ``template`` differ in
-    path, shape or dtype (``saved`` as restored from the file, ``template`` this run's)."""
-    check_leaves(_leaves_by_path(saved), _leaves_by_path(template), path=path, what=what)
-
-
-def _leaves_by_path(tree: PyTree) -> dict[str, Any]:
-    return {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_leaves_with_path(tree)}
 
 
 def check_leaves(

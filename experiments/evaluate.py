@@ -24,16 +24,12 @@ from asap_jax import acting
 from asap_jax import checkpoint as ckpt
 from asap_jax.agents.sac import make_sac
 from asap_jax.files import FileValidationError, read_json
+from asap_jax.io import write_json_atomic
 from asap_jax.policy import Policy, actor_template, load_policy, make_policy, save_policy
 from asap_jax.skill_env import SkillEnv
 from asap_jax.training import TrainConfig
-from experiments.pipeline import (
-    SUMMARY_METRICS,
-    record_episode,
-    summarise,
-    write_json,
-)
 from experiments.presets import PRESETS, PipelineConfig, preset
+from experiments.summary import SUMMARY_METRICS, record_episode, summarise
 
 # The final actors of a stage (``experiments.stages.stage_rl``): an orbax parameter directory
 # (``asap_jax.checkpoint.save_params``).
@@ -185,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         m = summary["metrics"][name]
         print(f"{name:>24}: {m['mean']:8.3f} ± {m['std']:.3f}")
     if args.out:
-        write_json(args.out, summary)
+        write_json_atomic(args.out, summary)
     if args.export:
         for s, policy in enumerate(policies):
             save_policy(

@@ -32,13 +32,13 @@ import experiments
 from asap_jax.files import FileValidationError
 from envs.validation import NonFiniteLossError
 from experiments.pipeline import (
-    SUMMARY_METRICS,
     RunDirError,
     build_context,
     interruption_message,
     run_pipeline,
 )
 from experiments.presets import PRESETS, EnvParamsOverrides, PipelineConfig, preset, resolve
+from experiments.summary import SUMMARY_METRICS
 
 # Flags of earlier versions, each the same as the flag it names.
 FLAG_ALIASES = {

@@ -47,18 +47,16 @@ from experiments.stages import (
     Context,
     StageInterrupted,
     double_init,
-    policy,
     stage_actor,
     stage_critic,
     stage_demos,
     stage_recovery,
     stage_rl,
 )
-from experiments.summary import SUMMARY_METRICS, record_episode, stage_evaluate, summarise
+from experiments.summary import stage_evaluate
 
 # Also the names ``experiments.evaluate`` takes from here.
 __all__ = [
-    "SUMMARY_METRICS",
     "Context",
     "RunDir",
     "RunDirError",
@@ -66,15 +64,9 @@ __all__ = [
     "build_context",
     "interruption_message",
     "open_run_dir",
-    "policy",
-    "record_episode",
     "run_pipeline",
-    "summarise",
     "work_in",
-    "write_json",
 ]
-
-write_json = write_json_atomic
 
 
 class RunDirError(RuntimeError):

@@ -1,4 +1,4 @@
-"""Session-wide test set-up: a persistent XLA compilation cache and shared fixtures.
+"""Session-wide test set-up: a persistent XLA compilation cache.
 
 XLA compile time dominates this suite on CPU, and many tests build the same programs (the same
 environment or agent configuration in several modules). A persistent compilation cache lets
@@ -23,9 +23,3 @@ def pytest_configure(config: pytest.Config) -> None:
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-
-@pytest.fixture
-def key() -> jax.Array:
-    """A typed PRNG key, the same in every test."""
-    return jax.random.key(0)

@@ -288,7 +288,10 @@ def test_saved_params_round_trip_and_refuse_another_network(tmp_path):
         ckpt.load_params(path, _params(8), what="actor network")
     with pytest.raises(FileValidationError, match=r"has no leaf \['params'\]\['Dense_1'\]"):
         ckpt.load_params(path, {"params": {**_params()["params"], "Dense_1": jnp.ones(2)}})
-    # Replacing is atomic; the old directory is gone once the new one is committed.
+    # Replacing is atomic; the old directory is gone once the new one is committed, and so is
+    # what a killed save of the same path left.
+    killed = tmp_path / "actor_params.orbax-checkpoint-tmp-1734567890"
+    (killed / "params").mkdir(parents=True)
     ckpt.save_params(path, _params(8))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["actor_params"]
     chex.assert_trees_all_equal(ckpt.load_params(path, _params(8)), _params(8))
