@@ -16,8 +16,12 @@ Channels and uint8 levels (the original's grey levels ×255, rounded):
 
     0  road and route: ``OFF_ROAD`` 0 outside the road, ``ROUTE_FILL`` 128 on the road (every
        lane of the straight highway is a route lane), ``LANE_LINE`` 70 on the lane lines drawn on
-       top: 0.5 m wide, the two road edges solid, the inner separators dashed 3 m on / 5 m off
-       along s.
+       top: 0.5 m wide, the two road edges solid (the left one is MetaDrive's yellow centre
+       line), the inner separators broken as MetaDrive draws them, 3-m dashes every 5 m
+       (3 m on / 2 m off) with the phase fixed to each road segment's start. With
+       ``bev.draw_oncoming`` (the default, as MetaDrive) the oncoming carriageway beyond the
+       centre line (same lane count and width) adds its broken separators and its solid far
+       edge; it gets lines only, no fill, since MetaDrive fills route lanes only.
     1  ego history: ``EGO_DOT`` 255 at each of the last ``ego_history_len`` ego positions (one pixel
        each, drawn at ``bev.ego_history_px_per_m`` when set); ``EGO_FOOTPRINT`` 128 for the ego's
        own body when ``bev.draw_ego``.
@@ -56,8 +60,16 @@ EGO_FOOTPRINT = 128
 TRAFFIC = 176
 
 LINE_WIDTH_M = 0.5  # m, lane-line width (the original's)
+# Broken lines as MetaDrive draws them (``LaneGraphics.STRIPE_LENGTH`` 3, ``STRIPE_SPACING`` 5): a
+# 3-m dash starts every 5 m of the lane's own arc length, 3 m on and 2 m off. The lane-graph
+# raster (``envs.lanegraph.road_images``) defines the same two values; it imports this module, so
+# it cannot be the single source without an import cycle.
 DASH_ON_M = 3.0  # m, painted length of a broken line
-DASH_OFF_M = 5.0  # m, gap of a broken line
+DASH_PERIOD_M = 5.0  # m, distance between the starts of consecutive dashes
+DASH_OFF_M = DASH_PERIOD_M - DASH_ON_M  # m, gap of a broken line (2 m)
+# MetaDrive's first block is two roads, a 10-m entrance (``FirstPGBlock.ENTRANCE_LENGTH``) and the
+# rest of the block; each road's lanes start their own arc length, hence their own dash phase.
+FIRST_BLOCK_ENTRANCE_M = 10.0
 
 
 def pixel_offsets_m(size_px: int, meters_per_px: float) -> np.ndarray:
@@ -90,14 +102,53 @@ def world_to_ego(ego_xy: jax.Array, ego_heading: jax.Array, xy: jax.Array) -> ja
     return jnp.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
 
 
+def segment_bounds(road: road_lib.Road, arc: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Start and end (m along s) of the MetaDrive road segment that contains each arc length.
+
+    The segments are the first block's 10-m entrance (``FIRST_BLOCK_ENTRANCE_M``), the rest of the
+    first block, then one segment per straight block (``road.block_ends``). Each segment's lanes
+    have their own arc length in MetaDrive, which fixes where their dashes fall.
+
+    Args:
+        road: the episode's road.
+        arc: (...) arc lengths in m.
+
+    Returns:
+        ``(start, end)``, each (...) m; arcs before 0 or past the road's end get the first or
+        last segment.
+    """
+    entrance = jnp.minimum(FIRST_BLOCK_ENTRANCE_M, road.block_ends[0])
+    bounds = jnp.concatenate([jnp.zeros((1,)), entrance[None], road.block_ends])
+    # A static chain of compares and selects (the block count is a shape): it fuses into one
+    # elementwise loop, about 3x faster on CPU than a searchsorted and two per-pixel gathers.
+    start = jnp.zeros_like(arc)
+    end = jnp.broadcast_to(bounds[1], arc.shape)
+    for i in range(1, bounds.shape[0] - 1):
+        past = arc >= bounds[i]
+        start = jnp.where(past, bounds[i], start)
+        end = jnp.where(past, bounds[i + 1], end)
+    return start, end
+
+
 def road_masks(
     road: road_lib.Road,
     ego_xy: jax.Array,
     ego_heading: jax.Array,
     size_px: int,
     meters_per_px: float,
+    *,
+    draw_oncoming: bool = True,
 ) -> tuple[jax.Array, jax.Array]:
     """Per-pixel road and lane-line masks of an ego-centred window.
+
+    Lines sit at d = k·w. k = 0 (the right road edge) and k = n (the left road edge, MetaDrive's
+    yellow centre line) are solid; 0 < k < n are the ego carriageway's broken separators. With
+    ``draw_oncoming`` the oncoming carriageway (MetaDrive's adverse road: the ego carriageway
+    mirrored across the centre line, same lane count and width) adds broken separators at
+    n < k < 2n and its solid far edge at k = 2n. It draws lines only: it is not part of
+    ``on_road``. A broken line is painted where the arc length of its lane, counted from the
+    start of its road segment (``segment_bounds``) in the lane's driving direction, satisfies
+    ``arc mod DASH_PERIOD_M < DASH_ON_M``; oncoming lanes run backwards, from the segment's end.
 
     Args:
         road: the episode's road.
@@ -105,12 +156,13 @@ def road_masks(
         ego_heading: () ego heading in rad.
         size_px: image side S.
         meters_per_px: ground resolution, m/px.
+        draw_oncoming: also draw the oncoming carriageway's lines (static).
 
     Returns:
         ``(on_road, on_line)``, each (S, S) bool. ``on_road``: 0 <= s < length and
         0 <= d < road width. ``on_line``: within ±``LINE_WIDTH_M``/2 (half-open, so a line
         aligned with the pixel grid is exactly one pixel wide at 0.5 m/px) of a lane line, inside
-        0 <= s < length, with the inner separators kept only on their painted dashes.
+        0 <= s < length, with the broken lines kept only on their painted dashes.
     """
     offsets = jnp.asarray(pixel_offsets_m(size_px, meters_per_px))
     fwd = offsets[:, None]  # (S, 1) forward of each row
@@ -121,16 +173,23 @@ def road_masks(
     arc, lat = road_lib.to_frenet(road, jnp.stack([x, y], axis=-1))
 
     lane_width = road.lane_width
+    lanes = road.num_lanes
     along = (arc >= 0.0) & (arc < road.length)
     right_edge, left_edge = road_lib.edges(road)
     on_road = along & (lat >= right_edge) & (lat < left_edge)
 
-    nearest = jnp.clip(jnp.round(lat / lane_width), 0, road.num_lanes)
+    last_line = 2 * lanes if draw_oncoming else lanes
+    nearest = jnp.clip(jnp.round(lat / lane_width), 0, last_line)
     offset = lat - nearest * lane_width
     near_line = (offset >= -0.5 * LINE_WIDTH_M) & (offset < 0.5 * LINE_WIDTH_M)
-    inner = (nearest > 0) & (nearest < road.num_lanes)
-    painted = jnp.mod(arc, DASH_ON_M + DASH_OFF_M) < DASH_ON_M
-    on_line = along & near_line & (~inner | painted)
+    broken = (nearest > 0) & (nearest < last_line) & (nearest != lanes)
+    start, end = segment_bounds(road, arc)
+    lane_arc = jnp.where(nearest > lanes, end - arc, arc - start) if draw_oncoming else arc - start
+    # lane_arc mod DASH_PERIOD_M via floor: XLA's CPU float remainder by a divisor that is not a
+    # power of two costs about 100x more than this and dominated the whole render.
+    phase = lane_arc - DASH_PERIOD_M * jnp.floor(lane_arc * (1.0 / DASH_PERIOD_M))
+    painted = phase < DASH_ON_M
+    on_line = along & near_line & (~broken | painted)
     return on_road, on_line
 
 
@@ -140,9 +199,16 @@ def road_layer(
     ego_heading: jax.Array,
     size_px: int,
     meters_per_px: float,
+    *,
+    draw_oncoming: bool = True,
 ) -> jax.Array:
-    """Channel 0: (S, S) uint8 with ``OFF_ROAD``, ``ROUTE_FILL`` and ``LANE_LINE`` on top."""
-    on_road, on_line = road_masks(road, ego_xy, ego_heading, size_px, meters_per_px)
+    """Channel 0: (S, S) uint8 with ``OFF_ROAD``, ``ROUTE_FILL`` and ``LANE_LINE`` on top.
+
+    Arguments as ``road_masks``.
+    """
+    on_road, on_line = road_masks(
+        road, ego_xy, ego_heading, size_px, meters_per_px, draw_oncoming=draw_oncoming
+    )
     level = jnp.where(on_road, ROUTE_FILL, OFF_ROAD)
     return jnp.where(on_line, LANE_LINE, level).astype(jnp.uint8)
 
@@ -301,7 +367,13 @@ def max_footprint_m(config: HighwayConfig) -> tuple[float, float]:
     return length, width
 
 
-def render_bev(config: HighwayConfig, state: EnvState, *, method: str = "window") -> jax.Array:
+def render_bev(
+    config: HighwayConfig,
+    state: EnvState,
+    *,
+    method: str = "window",
+    road_plane: jax.Array | None = None,
+) -> jax.Array:
     """The 5-channel BEV observation of one scene.
 
     Args:
@@ -309,6 +381,8 @@ def render_bev(config: HighwayConfig, state: EnvState, *, method: str = "window"
         state: one (unbatched) environment state; vmap for batches.
         method: "window" (local windows, scattered) or "dense" (every pixel against every
             vehicle); both give the same image.
+        road_plane: channel 0, (S, S) uint8, when the scene's road is not the highway's
+            ``state.road`` (the lane-graph scenarios crop it from their road images).
 
     Returns:
         (S, S, 5) uint8 with S = ``config.bev.size_px``; channels and levels in the module doc.
@@ -320,7 +394,12 @@ def render_bev(config: HighwayConfig, state: EnvState, *, method: str = "window"
     ego_xy = jnp.stack([state.ego.x, state.ego.y])
     ego_heading = state.ego.heading
 
-    road = road_layer(state.road, ego_xy, ego_heading, size, mpp)
+    if road_plane is None:
+        road = road_layer(
+            state.road, ego_xy, ego_heading, size, mpp, draw_oncoming=bev.draw_oncoming
+        )
+    else:
+        road = road_plane
 
     history_ppm = bev.ego_history_px_per_m or 1.0 / mpp
     history = draw_dots(

@@ -41,12 +41,17 @@ class BEVConfig:
         ego_history_px_per_m: resolution of the ego-history channel; ``None`` draws it at the same
             scale as the other channels (the original draws it at 4 px/m: see ``reference``).
         draw_ego: draw the ego footprint in the history channel (the original never does).
+        draw_oncoming: draw the oncoming carriageway's lane lines in the road channel (its
+            broken separators and its solid far edge, beyond the centre line; lines only, no
+            fill), as MetaDrive's BEV does. ``False`` draws only the ego carriageway's lines, as
+            before this option existed (the dash rule of ``envs.raster`` applies either way).
     """
 
     size_px: int = 200
     meters_per_px: float = 0.5
     ego_history_px_per_m: float | None = None
     draw_ego: bool = True
+    draw_oncoming: bool = True
 
     def __post_init__(self):
         validation.check_int("BEVConfig", "size_px", self.size_px, lo=8)
@@ -63,6 +68,7 @@ class BEVConfig:
             allow_none=True,
         )
         validation.check_bool("BEVConfig", "draw_ego", self.draw_ego)
+        validation.check_bool("BEVConfig", "draw_oncoming", self.draw_oncoming)
 
     @property
     def range_m(self) -> float:
@@ -89,7 +95,14 @@ class HighwayConfig:
         spawn_start_m: first spawn slot position (the original skips the first 15 m).
         slot_spacing_m: spacing of spawn slots along each lane.
         dt: simulation step in s.
-        ego_spawn_lane: lane index of the ego at reset; -1 draws it uniformly per episode.
+        ego_spawn_lane: lane index of the ego at reset, counted as ``ego_spawn_lane_from`` says;
+            -1 draws it uniformly per episode.
+        ego_spawn_lane_from: which road edge ``ego_spawn_lane`` counts from. "right": lane 0 is
+            the rightmost lane (``envs.road``'s indexing). "left": lane 0 is the leftmost lane,
+            next to the centre line, MetaDrive's convention; the ego then starts on lane
+            ``num_lanes - 1 - ego_spawn_lane`` from the right. The two agree only when
+            ``ego_spawn_lane`` is the middle lane (index 2 of 5 lanes). The default stays
+            "right" so that committed results stay comparable.
         ego_spawn_s_m: longitudinal spawn position of the ego in m.
         ego_length_m, ego_width_m: ego body in m.
         wheelbase_m: ego kinematic-bicycle wheelbase in m.
@@ -123,6 +136,7 @@ class HighwayConfig:
     slot_spacing_m: float = 10.0
     dt: float = 0.1
     ego_spawn_lane: int = 2
+    ego_spawn_lane_from: Literal["right", "left"] = "right"
     ego_spawn_s_m: float = 5.0
     ego_length_m: float = 4.51
     ego_width_m: float = 1.852
@@ -188,6 +202,9 @@ class HighwayConfig:
             lo=-1,
             hi=lanes - 1,
             what=f"an integer (-1: a random lane; the smallest lane count is {lanes})",
+        )
+        validation.check_choice(
+            owner, "ego_spawn_lane_from", self.ego_spawn_lane_from, ("right", "left")
         )
         num("ego_spawn_s_m", self.ego_spawn_s_m, lo=0.0, unit="m")
         for name in ("ego_length_m", "ego_width_m", "wheelbase_m"):

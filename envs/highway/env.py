@@ -127,7 +127,10 @@ class HighwayEnv:
         lane_speeds = params.lane_speed_mean + params.lane_speed_spread * jax.random.uniform(
             speed_key, (c.max_lanes,), minval=-1.0, maxval=1.0
         )
-        if c.ego_spawn_lane >= 0:
+        if c.ego_spawn_lane >= 0 and c.ego_spawn_lane_from == "left":
+            # MetaDrive's index counts from the left road edge; the road counts from the right.
+            ego_lane = road.num_lanes - 1 - jnp.asarray(c.ego_spawn_lane, jnp.int32)
+        elif c.ego_spawn_lane >= 0:
             ego_lane = jnp.asarray(c.ego_spawn_lane, jnp.int32)
         else:
             ego_lane = jax.random.randint(lane_key, (), 0, road.num_lanes)

@@ -348,6 +348,28 @@ def test_passed_cars_are_counted_and_rewarded():
     assert passed_reward == pytest.approx(0.1)
 
 
+@pytest.mark.parametrize("num_lanes", [4, 6])
+@pytest.mark.parametrize("count_from", ["left", "right"])
+def test_ego_spawn_lane_counts_from_the_chosen_road_edge(num_lanes, count_from):
+    # MetaDrive's lane 2 counts from the left edge (the centre line); the road's from the right.
+    env, params = envs.make(
+        "highway", lane_counts=(num_lanes,), ego_spawn_lane=2, ego_spawn_lane_from=count_from
+    )
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    states = jax.jit(jax.vmap(env.reset_state, in_axes=(0, None)))(keys, params)
+    assert (np.asarray(states.road.num_lanes) == num_lanes).all()
+    expected = num_lanes - 1 - 2 if count_from == "left" else 2
+    lane = np.floor(np.asarray(states.ego.y) / np.asarray(states.road.lane_width))
+    np.testing.assert_array_equal(lane, expected)
+    # The ego sits on its lane's centre line.
+    centre = (expected + 0.5) * np.asarray(states.road.lane_width)
+    np.testing.assert_allclose(np.asarray(states.ego.y), centre, atol=1e-5)
+
+
+def test_ego_spawn_lane_from_defaults_to_the_right_edge():
+    assert envs.make("highway")[0].config.ego_spawn_lane_from == "right"
+
+
 @pytest.mark.parametrize(
     ("override", "message"),
     [
@@ -357,6 +379,8 @@ def test_passed_cars_are_counted_and_rewarded():
         (dict(max_vehicles=10), "max_vehicles"),
         (dict(lane_width_range_m=(4.0, 3.0)), "lane_width_range_m"),
         (dict(ego_spawn_lane=5), "ego_spawn_lane"),
+        (dict(ego_spawn_lane=4, ego_spawn_lane_from="left"), "ego_spawn_lane"),
+        (dict(ego_spawn_lane_from="middle"), "ego_spawn_lane_from"),
         (dict(observation="pixels"), "observation"),
         (dict(no_such_option=1), "Unknown option"),
         (dict(idm_delta=float("nan")), "finite"),

@@ -34,6 +34,7 @@ def make_state(
     num_lanes: int = 4,
     lane_width: float = 4.0,
     road_length: float = 500.0,
+    block_ends=None,
     history_len: int = 10,
 ) -> EnvState:
     """A hand-made ``EnvState``.
@@ -45,6 +46,7 @@ def make_state(
         traffic_valid: (3, N) bool; default all valid.
         lengths, widths: (N,) m; default 4.0 × 2.0.
         ego_history: (H, 2) world positions, oldest first; default all at the ego.
+        block_ends: end of each block along s in m; default ``[70, road_length]``.
     """
     f32 = lambda a: jnp.asarray(a, jnp.float32)
     if traffic_poses is None:
@@ -81,7 +83,7 @@ def make_state(
         num_lanes=jnp.asarray(num_lanes, jnp.int32),
         lane_width=f32(lane_width),
         length=f32(road_length),
-        block_ends=f32([70.0, road_length]),
+        block_ends=f32([70.0, road_length] if block_ends is None else block_ends),
     )
     return EnvState(
         road=road,
@@ -150,10 +152,20 @@ def reference_bev(config: HighwayConfig, state: EnvState) -> np.ndarray:
     w = float(state.road.lane_width)
     along = (s >= 0) & (s < float(state.road.length))
     out[..., 0] = np.where(along & (d >= 0) & (d < num_lanes * w), 128, 0)
-    for k in range(num_lanes + 1):
+    # MetaDrive's road segments: the first block's 10-m entrance, its rest, then each block. A
+    # lane's dashes start every 5 m of its own arc length: from the segment's start for the ego
+    # carriageway, from its end for the oncoming one (lines k = n+1 .. 2n, not filled).
+    block_ends = np.asarray(state.road.block_ends, np.float64)
+    bounds = np.concatenate([[0.0, min(10.0, block_ends[0])], block_ends])
+    index = np.clip(np.searchsorted(bounds, s, side="right"), 1, len(bounds) - 1)
+    start, end = bounds[index - 1], bounds[index]
+    last = 2 * num_lanes if bev.draw_oncoming else num_lanes
+    for k in range(last + 1):
         line = along & (d - k * w >= -0.25) & (d - k * w < 0.25)
         if 0 < k < num_lanes:
-            line &= np.mod(s, 8.0) < 3.0
+            line &= np.mod(s - start, 5.0) < 3.0
+        elif num_lanes < k < last:
+            line &= np.mod(end - s, 5.0) < 3.0
         out[..., 0][line] = 70
 
     hist_ppm = bev.ego_history_px_per_m or 1.0 / mpp
@@ -300,24 +312,98 @@ def test_the_three_traffic_channels_come_from_the_three_history_frames():
         assert covered(obs[:, :, 2 + t]) == box(range(first_row, first_row + 8), range(30, 34))
 
 
+def interior_runs(painted: np.ndarray) -> tuple[list[int], list[int]]:
+    """Lengths in pixels of the painted and of the clear runs of a 1-D mask, minus the two ends."""
+    painted = np.asarray(painted, bool)
+    edges = np.flatnonzero(np.diff(painted.astype(int))) + 1
+    starts = np.concatenate([[0], edges])
+    lengths = np.diff(np.concatenate([starts, [painted.size]]))
+    values = painted[starts]
+    inner = slice(1, -1)  # the first and last runs are cut by the image border
+    return lengths[inner][values[inner]].tolist(), lengths[inner][~values[inner]].tolist()
+
+
 def test_road_channel_has_fill_solid_edges_and_dashed_separators():
     # Ego at d = 6.1 m on 4 lanes of 4 m: lines at d = 0, 4, 8, 12, 16 fall on columns
-    # 44, 36, 28, 20, 12; the road (d in [0, 16)) spans columns 12..43.
+    # 44, 36, 28, 20, 12; the road (d in [0, 16)) spans columns 12..43. Beyond the centre line
+    # (d = 16) the oncoming carriageway's first separator (d = 20) falls on column 4.
     obs = np.asarray(jitted(small_config())(make_state()))
     road = obs[:, :, 0]
     assert set(np.unique(road)) == {raster.OFF_ROAD, raster.LANE_LINE, raster.ROUTE_FILL}
     assert (road[:, 44] == raster.LANE_LINE).all() and (road[:, 12] == raster.LANE_LINE).all()
-    assert (road[:, 45:] == raster.OFF_ROAD).all() and (road[:, :12] == raster.OFF_ROAD).all()
+    assert (road[:, 45:] == raster.OFF_ROAD).all()
+    assert (np.delete(road[:, :12], 4, axis=1) == raster.OFF_ROAD).all()
+    assert set(road[:, 4]) == {raster.LANE_LINE, raster.OFF_ROAD}
     fill_cols = [c for c in range(13, 44) if c not in (20, 28, 36)]
     assert (road[:, fill_cols] == raster.ROUTE_FILL).all()
     for col in (20, 28, 36):
-        painted = (road[:, col] == raster.LANE_LINE).astype(int)
         assert set(road[:, col]) == {raster.LANE_LINE, raster.ROUTE_FILL}
-        edges = np.flatnonzero(np.diff(painted)) + 1
-        runs = np.diff(edges)  # interior run lengths alternate 3 m on (6 px) and 5 m off (10 px)
-        assert set(runs.tolist()) == {6, 10}
+        # Interior runs alternate 3 m on (6 px) and 2 m off (4 px).
+        on, off = interior_runs(road[:, col] == raster.LANE_LINE)
+        assert set(on) == {6} and set(off) == {4}
     # The separators' dashes are in phase along s for every lane.
     assert (road[:, 20] == road[:, 28]).all() and (road[:, 28] == road[:, 36]).all()
+
+
+@pytest.mark.parametrize("mpp", [0.5, 0.25])
+def test_broken_lines_are_3_m_on_and_2_m_off_at_the_raster_resolution(mpp):
+    # Ego 0.5 px left of the separator d = 8 m, so the centre column holds it, heading along
+    # the road; a window of 60 m along s inside one segment [70, 500) m.
+    size = round(60.0 / mpp)
+    config = HighwayConfig(bev=BEVConfig(size_px=size, meters_per_px=mpp))
+    state = make_state(ego_pose=(130.0, 8.0 + 0.5 * mpp, 0.0))
+    road = np.asarray(jitted(config)(state))[:, :, 0]
+    column = road[:, size // 2]  # centre at d = 8 m exactly
+    on, off = interior_runs(column == raster.LANE_LINE)
+    assert len(on) >= 10
+    assert {n * mpp for n in on} == {3.0} and {n * mpp for n in off} == {2.0}
+    assert raster.DASH_ON_M == 3.0 and raster.DASH_OFF_M == 2.0 and raster.DASH_PERIOD_M == 5.0
+
+
+def test_dash_phase_restarts_at_each_road_segment():
+    # Segments [70, 134) and [134, 500) m. Pixel rows have s = 148.85 - 0.5 r at ego x = 133.1.
+    # Ego carriageway (d = 4, column 36): dashes from each segment's start, so s in [130, 133)
+    # then [134, 137): a 1-m gap just before the boundary. Oncoming (d = 20, column 4): from
+    # each segment's end, 134 - s and 500 - s.
+    state = make_state(ego_pose=(133.1, 6.1, 0.0), block_ends=[70.0, 134.0, 500.0])
+    road = np.asarray(jitted(small_config())(state))[:, :, 0]
+    s = 148.85 - 0.5 * np.arange(S)
+    ego_side = np.where(s < 134.0, np.mod(s - 70.0, 5.0), np.mod(s - 134.0, 5.0)) < 3.0
+    oncoming = np.where(s < 134.0, np.mod(134.0 - s, 5.0), np.mod(500.0 - s, 5.0)) < 3.0
+    np.testing.assert_array_equal(road[:, 36] == raster.LANE_LINE, ego_side)
+    np.testing.assert_array_equal(road[:, 4] == raster.LANE_LINE, oncoming)
+    assert not ego_side[(s >= 133.0) & (s < 134.0)].any() and ego_side[np.isclose(s, 134.35)].all()
+
+
+def test_oncoming_carriageway_draws_lines_only_beyond_the_centre_line():
+    # Ego at d = 12.1 m, the left edge of 4 lanes of 3 m; column c holds d = 27.85 - 0.5 c.
+    # Centre line d = 12 -> column 32; oncoming separators d = 15, 18, 21 -> columns 26, 20, 14;
+    # its far edge d = 24 -> column 8; d = 27 (column 2) is no line.
+    state = make_state(ego_pose=(100.1, 12.1, 0.0), lane_width=3.0)
+    road = np.asarray(jitted(small_config())(state))[:, :, 0]
+    for col in (32, 8):
+        assert (road[:, col] == raster.LANE_LINE).all()
+    for col in (26, 20, 14):
+        assert set(road[:, col]) == {raster.LANE_LINE, raster.OFF_ROAD}
+        on, off = interior_runs(road[:, col] == raster.LANE_LINE)
+        assert set(on) == {6} and set(off) == {4}
+    # Not filled: every other pixel left of the centre line is off-road.
+    others = [c for c in range(32) if c not in (26, 20, 14, 8)]
+    assert (road[:, others] == raster.OFF_ROAD).all()
+    # The oncoming separators share one phase (from the segment's end), and differ from the
+    # ego carriageway's (from the segment's start) here: 500 - s vs s - 70.
+    assert (road[:, 26] == road[:, 20]).all() and (road[:, 20] == road[:, 14]).all()
+    assert (road[:, 26] != road[:, 38]).any()
+
+    # draw_oncoming=False: only the ego carriageway, the same pixels right of the centre line.
+    without = np.asarray(jitted(small_config(draw_oncoming=False))(state))[:, :, 0]
+    assert (without[:, :32] == raster.OFF_ROAD).all()
+    np.testing.assert_array_equal(without[:, 32:], road[:, 32:])
+
+
+def test_draw_oncoming_must_be_a_bool():
+    with pytest.raises((TypeError, ValueError), match="draw_oncoming"):
+        BEVConfig(draw_oncoming="yes")
 
 
 def test_road_channel_ends_where_the_road_ends():
@@ -373,6 +459,20 @@ def test_quirk_options_match_the_reference():
     obs = np.asarray(jitted(config)(state))
     expected = reference_bev(config, state)
     assert np.mean(obs[:, :, 1] == expected[:, :, 1]) >= 0.995
+
+
+@pytest.mark.parametrize("draw_oncoming", [True, False])
+def test_road_channel_matches_the_reference_near_the_centre_line_and_block_ends(draw_oncoming):
+    # Ego by the centre line, rotated, with the window over two block ends and the 10-m
+    # entrance, so that the oncoming lines and every segment's dash phase are in view.
+    config = small_config(draw_oncoming=draw_oncoming)
+    for ego_pose in ((30.3, 11.2, 0.4), (95.7, 13.9, -0.3)):
+        state = make_state(ego_pose=ego_pose, lane_width=3.3, block_ends=[70.0, 83.7, 111.2, 500.0])
+        road = np.asarray(jitted(config)(state))[:, :, 0]
+        expected = reference_bev(config, state)[:, :, 0]
+        assert np.mean(road == expected) >= 0.995
+        ego_only = reference_bev(small_config(draw_oncoming=False), state)[:, :, 0]
+        assert (expected != ego_only).any() == draw_oncoming  # the oncoming lines are in view
 
 
 def test_vmapped_render_equals_unbatched_renders():

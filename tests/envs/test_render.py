@@ -37,6 +37,9 @@ def test_render_rgb_draws_road_lines_traffic_and_ego_where_they_are():
     assert all(colour_at(frame, r, 224) == render.LANE_LINE for r in range(400))  # right edge
     assert colour_at(frame, 300, 212) == render.ROAD  # d = 2.975 m, behind the ego
     assert colour_at(frame, 200, 399) == render.BACKGROUND  # 43 m to the right: off the road
+    # The oncoming carriageway beyond the centre line (d = 16 m): lines only, on the background.
+    assert all(colour_at(frame, r, 96) == render.LANE_LINE for r in range(400))  # d = 31.975
+    assert colour_at(frame, 200, 104) == render.BACKGROUND  # d = 29.975 m, not filled
 
 
 def test_render_rgb_draws_the_trajectory_over_the_scene():
