@@ -21,11 +21,12 @@ from envs.highway.config import (
     BEVConfig,
     EnvParams,
     HighwayConfig,
-    default_params,
     validate_params,
 )
 from envs.highway.env import HighwayEnv
 from envs.highway.state import Ego, EnvState, Traffic
+from envs.junction.config import JunctionConfig
+from envs.junction.env import JunctionEnv
 from envs.road import Road
 from envs.types import SceneEnv
 from envs.wrappers import AutoResetWrapper, VmapWrapper, Wrapper
@@ -38,6 +39,8 @@ __all__ = [
     "EnvState",
     "HighwayConfig",
     "HighwayEnv",
+    "JunctionConfig",
+    "JunctionEnv",
     "Road",
     "SceneEnv",
     "Traffic",
@@ -48,7 +51,11 @@ __all__ = [
     "validate_params",
 ]
 
-_ENVS = {"highway": (HighwayEnv, HighwayConfig)}
+_ENVS = {
+    "highway": (HighwayEnv, HighwayConfig),
+    "roundabout": (JunctionEnv, JunctionConfig),
+    "intersection": (JunctionEnv, JunctionConfig),
+}
 
 # Importing the package registers its Gymnasium ids (``envs.gym_ids``); the simulator behind
 # them is built only by ``gymnasium.make``.
@@ -60,12 +67,16 @@ def registered() -> tuple[str, ...]:
     return tuple(_ENVS)
 
 
-def make(name: str, config: HighwayConfig | None = None, **overrides: Any) -> tuple[Any, EnvParams]:
+def make(
+    name: str, config: HighwayConfig | JunctionConfig | None = None, **overrides: Any
+) -> tuple[Any, EnvParams]:
     """Build an environment and its default parameters.
 
     Args:
-        name: environment name (``"highway"``).
-        config: a full static config to start from (defaults to ``HighwayConfig()``).
+        name: environment name: ``"highway"``, ``"roundabout"`` or ``"intersection"`` (the
+            lane-graph scenarios, ``envs.junction``).
+        config: a full static config to start from (defaults to ``HighwayConfig()``, or
+            ``JunctionConfig(scenario=name)``).
         **overrides: fields of the static config or of ``EnvParams``; ``bev`` may be a dict of
             ``BEVConfig`` fields.
 
@@ -88,11 +99,23 @@ def make(name: str, config: HighwayConfig | None = None, **overrides: Any) -> tu
             f"{', '.join(sorted(param_fields))}."
         )
     cfg_over = {k: v for k, v in overrides.items() if k in config_fields}
+    if config is None:
+        config = config_cls(scenario=name) if config_cls is JunctionConfig else config_cls()
+    elif not isinstance(config, config_cls):
+        raise ValueError(
+            f"make({name!r}): config must be a {config_cls.__name__}, got {type(config).__name__}."
+        )
+    if config_cls is JunctionConfig and cfg_over.get("scenario", name) != name:
+        raise ValueError(
+            f"make({name!r}): scenario must be {name!r}, got {cfg_over['scenario']!r}."
+        )
     if isinstance(cfg_over.get("bev"), dict):
-        base_bev = (config or config_cls()).bev
-        cfg_over["bev"] = dataclasses.replace(base_bev, **cfg_over["bev"])
-    config = dataclasses.replace(config or config_cls(), **cfg_over)
+        cfg_over["bev"] = dataclasses.replace(config.bev, **cfg_over["bev"])
+    config = dataclasses.replace(config, **cfg_over)
     values = {k: v for k, v in overrides.items() if k in param_fields}
     validate_params(EnvParams().replace(**values))  # types, ranges, float32 overflow
-    params = default_params().replace(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
-    return env_cls(config), params
+    env = env_cls(config)
+    params = env.default_params().replace(
+        **{k: jnp.asarray(v, jnp.float32) for k, v in values.items()}
+    )
+    return env, params

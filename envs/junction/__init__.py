@@ -1,0 +1,1 @@
+"""The roundabout and intersection scenarios on the lane graph."""
