@@ -16,7 +16,7 @@ from flax import struct
 from gymnasium.utils.env_checker import check_env
 
 import envs
-from envs import gym_adapter
+from envs import gym_adapter, gym_ids
 from envs.gym_adapter import FunctionalGymEnv
 
 
@@ -173,3 +173,22 @@ def test_readme_gymnasium_example_runs_in_a_fresh_interpreter():
         cwd=Path(__file__).resolve().parents[2],
     )
     assert result.returncode == 0, result.stderr[-2000:]
+
+
+@pytest.mark.parametrize("env_id", [gym_ids.ROUNDABOUT_ID, gym_ids.INTERSECTION_ID])
+def test_registered_junction_vector_ids_pass_check_env(env_id):
+    gym_env = gymnasium.make(env_id, num_maps=1)
+    check_env(gym_env.unwrapped, skip_render_check=True)
+    obs, _ = gym_env.reset(seed=0)
+    assert obs.shape == gym_env.unwrapped.env.observation_shape and obs.dtype == np.float32
+    assert gym_env.action_space.shape == (2,)
+    gym_env.close()
+
+
+@pytest.mark.slow
+def test_registered_junction_bev_id_passes_check_env():
+    gym_env = gymnasium.make(gym_ids.INTERSECTION_BEV_ID, num_maps=1, bev={"size_px": 32})
+    check_env(gym_env.unwrapped, skip_render_check=True)
+    obs, _ = gym_env.reset(seed=0)
+    assert obs.shape == (32, 32, 5) and obs.dtype == np.uint8
+    gym_env.close()
