@@ -1,13 +1,25 @@
-"""Simulation steps per second of the highway env against ``num_envs``, beside highway-env.
+"""Simulation steps per second of a scenario's env against ``num_envs``, beside highway-env.
 
-Both simulators step at 10 Hz with ≥ 50 traffic vehicles and random continuous actions. Ours runs
-``--steps`` steps of ``num_envs`` auto-resetting environments in one jitted ``lax.scan``; the
-compile time is reported apart. highway-env (if installed: ``pip install -e ".[bench]"``) runs in
-the same process with ``simulation_frequency = policy_frequency = 10``, 50 vehicles, 4 lanes and
-``ContinuousAction``.
+Both simulators step at 10 Hz with random actions. Ours runs ``--steps`` steps of ``num_envs``
+auto-resetting environments (uniform ``[steer, accel]`` in [-1, 1]^2) in one jitted ``lax.scan``;
+the compile time is reported apart. highway-env (if installed: ``pip install -e ".[bench]"``)
+runs in the same process with ``simulation_frequency = policy_frequency = 10`` and
+``action_space.sample()`` actions, resetting when an episode ends:
+
+* ``--scenario highway`` (default): ``highway-v0`` with 50 vehicles, 4 lanes and
+  ``ContinuousAction`` against ours with 4 lanes, ≥ 50 vehicles; results in
+  ``benchmarks/results/env_throughput.json``;
+* ``--scenario roundabout`` / ``intersection``: ``roundabout-v0`` / ``intersection-v0`` with their
+  own traffic settings and ``DiscreteMetaAction`` (their reward code rejects
+  ``ContinuousAction``) against ``envs.make(scenario)``; results in
+  ``benchmarks/results/env_throughput_<scenario>.json``.
+
+The vehicle counts are the mean over the timed steps (ours: valid vehicles per env; highway-env:
+``len(env.unwrapped.road.vehicles)``, the ego included).
 
 Usage:
-    python -m benchmarks.env_throughput [--num-envs 1 64 1024 4096] [--steps 200]
+    python -m benchmarks.env_throughput [--scenario highway] [--num-envs 1 64 1024 4096] \
+        [--steps 200]
 """
 
 from __future__ import annotations
@@ -15,9 +27,9 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
+from typing import Literal
 
 import jax
-import numpy as np
 import tyro
 
 import envs
@@ -25,26 +37,49 @@ from benchmarks.common import print_table, time_jitted, write_result
 
 # 4 lanes, 400 m of spawn range at density 0.33: 51 vehicles per environment.
 SCENE = dict(lane_counts=(4,), spawn_range_m=400.0, traffic_density=0.33, max_vehicles=64)
+RESULTS = Path("benchmarks/results")
+# highway-env's peer of each scenario: gymnasium id and config beyond the 10 Hz base. The
+# junction peers keep their default DiscreteMetaAction: their reward code (``action in [0, 2]``)
+# fails with ContinuousAction. Random actions are ``action_space.sample()`` either way.
+CONTINUOUS = {"action": {"type": "ContinuousAction"}}
+PEERS = {
+    "highway": (
+        "highway-v0",
+        {**CONTINUOUS, "vehicles_count": 50, "lanes_count": 4, "duration": 10_000},
+    ),
+    "roundabout": ("roundabout-v0", {}),
+    "intersection": ("intersection-v0", {}),
+}
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
     """Options of the simulator throughput benchmark."""
 
+    scenario: Literal["highway", "roundabout", "intersection"] = "highway"
+    """which env (and highway-env peer) to measure"""
     num_envs: tuple[int, ...] = (1, 64, 1024, 4096)
     """numbers of parallel environments, one measurement each"""
     steps: int = 200
     """scan length per measurement"""
     peer_steps: int = 300
     """highway-env steps timed"""
-    out: Path = Path("benchmarks/results/env_throughput.json")
-    """JSON result file"""
+    out: Path | None = None
+    """JSON result file (default: benchmarks/results/env_throughput.json for the highway,
+    env_throughput_<scenario>.json otherwise)"""
 
     def __post_init__(self) -> None:
         if not self.num_envs or min(self.num_envs) < 1:
             raise ValueError(f"--num-envs needs values >= 1, got {self.num_envs}")
         if self.steps < 1 or self.peer_steps < 1:
             raise ValueError("--steps and --peer-steps must be >= 1")
+
+    @property
+    def out_path(self) -> Path:
+        if self.out is not None:
+            return self.out
+        suffix = "" if self.scenario == "highway" else f"_{self.scenario}"
+        return RESULTS / f"env_throughput{suffix}.json"
 
 
 def make_rollout(env, params, num_envs: int, steps: int):
@@ -63,42 +98,47 @@ def make_rollout(env, params, num_envs: int, steps: int):
             _, state, reward, *_ = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(s_key, num_envs), state, actions, params
             )
-            return state, reward.sum()
+            return state, (reward.sum(), state.traffic.valid.sum())
 
-        state, rewards = jax.lax.scan(body, state, jax.random.split(run_key, steps))
-        return rewards.sum(), state.traffic.valid.sum()
+        state, (rewards, valid) = jax.lax.scan(body, state, jax.random.split(run_key, steps))
+        return rewards.sum(), valid.mean() / num_envs
 
     return rollout
 
 
-def highway_env_steps_per_s(steps: int) -> float | None:
+def highway_env_steps_per_s(scenario: str, steps: int) -> tuple[float | None, float | None]:
+    """highway-env's ``env.step`` per s and mean vehicle count (ego included), or Nones."""
     try:
         import gymnasium as gym
         import highway_env  # noqa: F401
     except ImportError:
         print("highway-env is not installed; pip install -e '.[bench]' to compare.")
-        return None
-    env = gym.make(
-        "highway-v0",
-        config={
-            "simulation_frequency": 10,
-            "policy_frequency": 10,
-            "vehicles_count": 50,
-            "lanes_count": 4,
-            "action": {"type": "ContinuousAction"},
-            "duration": 10_000,
-            "offscreen_rendering": True,
-        },
-    )
+        return None, None
+    env_id = PEERS[scenario][0]
+    env = gym.make(env_id, config=peer_config(scenario))
     env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    done_steps, start = 0, time.perf_counter()
+    env.action_space.seed(0)
+    done_steps, vehicles, elapsed = 0, 0, 0.0
     while done_steps < steps:
-        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
-        done_steps += 1
+        start = time.perf_counter()
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
         if term or trunc:
             env.reset()
-    return done_steps / (time.perf_counter() - start)
+        elapsed += time.perf_counter() - start
+        done_steps += 1
+        vehicles += len(env.unwrapped.road.vehicles)
+    env.close()
+    return done_steps / elapsed, vehicles / done_steps
+
+
+def peer_config(scenario: str) -> dict:
+    """The highway-env config of ``scenario``'s peer (10 Hz physics and decisions)."""
+    return {
+        "simulation_frequency": 10,
+        "policy_frequency": 10,
+        "offscreen_rendering": True,
+        **PEERS[scenario][1],
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -109,36 +149,52 @@ def main(argv: list[str] | None = None) -> None:
         description=__doc__.split("\n")[0],
     )
 
-    env, params = envs.make("highway", **SCENE)
+    scene = SCENE if args.scenario == "highway" else {}
+    env, params = envs.make(args.scenario, **scene)
     _, state = env.reset(jax.random.PRNGKey(0), params)
     vehicles = int(state.traffic.valid.sum())
-    peer = highway_env_steps_per_s(args.peer_steps)
+    peer, peer_vehicles = highway_env_steps_per_s(args.scenario, args.peer_steps)
     rows, results = [], []
     for n in args.num_envs:
         rollout = make_rollout(env, params, n, args.steps)
         timing = time_jitted(rollout, jax.random.PRNGKey(1), repeats=3)
         compile_s = timing.compile_s
+        mean_vehicles = float(timing.result[1])
         sps = n * args.steps / timing.run_s_min
         ratio = sps / peer if peer else None
-        rows.append([n, vehicles, f"{compile_s:.1f}", sps, f"{ratio:,.0f}x" if ratio else "n/a"])
+        ratio_s = (f"{ratio:,.0f}x" if ratio >= 10 else f"{ratio:,.2f}x") if ratio else "n/a"
+        rows.append([n, mean_vehicles, f"{compile_s:.1f}", sps, ratio_s])
         results.append(
-            dict(num_envs=n, steps_per_s=sps, compile_s=compile_s, ratio_to_highway_env=ratio)
+            dict(
+                num_envs=n,
+                steps_per_s=sps,
+                compile_s=compile_s,
+                mean_vehicles_per_env=mean_vehicles,
+                ratio_to_highway_env=ratio,
+            )
         )
     if peer:
-        rows.append(["highway-env (1 process)", 50, "-", peer, "1x"])
+        rows.append(
+            [f"highway-env {PEERS[args.scenario][0]} (1 process)", peer_vehicles, "-", peer, "1x"]
+        )
     print_table(
-        "Highway simulation steps/s (10 Hz, random continuous actions)",
+        f"{args.scenario.capitalize()} simulation steps/s (10 Hz, random actions)",
         ["num_envs", "vehicles/env", "compile s", "sim steps/s", "vs highway-env"],
         rows,
     )
     write_result(
-        args.out,
+        args.out_path,
         dict(
             benchmark="env_throughput",
-            scene=SCENE,
+            scenario=args.scenario,
+            scene=scene,
+            max_vehicles=int(state.traffic.valid.shape[-1]),
             vehicles_per_env=vehicles,
             steps=args.steps,
+            highway_env_id=PEERS[args.scenario][0],
+            highway_env_config=peer_config(args.scenario),
             highway_env_steps_per_s=peer,
+            highway_env_mean_vehicles=peer_vehicles,
             results=results,
         ),
     )
