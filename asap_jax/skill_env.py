@@ -203,12 +203,15 @@ class SkillEnv(Wrapper):
 
 
 def make_skill_env(
-    skill: SkillKind = "paper", horizon: int = 10, **overrides: Any
+    skill: SkillKind = "paper", horizon: int = 10, name: str = "highway", **overrides: Any
 ) -> tuple[SkillEnv, Any]:
-    """``envs.make("highway", **overrides)`` in a ``SkillEnv``. Returns ``(env, params)``."""
+    """``envs.make(name, **overrides)`` in a ``SkillEnv``. Returns ``(env, params)``.
+
+    ``name`` is any ``envs.registered()`` scenario: "highway", "roundabout", "intersection".
+    """
     import envs
 
-    env, params = envs.make("highway", **overrides)
+    env, params = envs.make(name, **overrides)
     return SkillEnv(env, skill=skill, horizon=horizon), params
 
 

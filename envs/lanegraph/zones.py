@@ -108,27 +108,20 @@ def body_reach_m(m: RoadMap) -> np.ndarray:
     return 0.5 * MAX_BODY_WIDTH_M + MAX_BODY_LENGTH_M**2 / (8.0 * radius)
 
 
-def _linked(m: RoadMap) -> set[tuple[int, int]]:
-    """Lane pairs that never need a zone: linked within two hops, or on consecutive roads."""
-    linked = set()
-    road_links = set()
-    for a in range(m.num_lanes):
-        for b in m.lane_succ[a]:
-            if b >= 0:
-                road_links |= {(m.lane_road[a], m.lane_road[b]), (m.lane_road[b], m.lane_road[a])}
-    for a in range(m.num_lanes):
-        for b in m.lane_succ[a]:
-            if b < 0:
-                continue
-            linked |= {(a, int(b)), (int(b), a)}
-            for c in m.lane_succ[b]:
-                if c >= 0:
-                    linked |= {(a, int(c)), (int(c), a)}
-    for a in range(m.num_lanes):
-        for b in range(m.num_lanes):
-            if (m.lane_road[a], m.lane_road[b]) in road_links:
-                linked.add((a, b))
-    return linked
+def _linked(m: RoadMap) -> np.ndarray:
+    """(L, L) bool: lane pairs that never need a zone (linked within two hops, consecutive
+    roads)."""
+    n = m.num_lanes
+    succ = np.zeros((n, n), bool)
+    for k in range(m.lane_succ.shape[1]):
+        a = np.flatnonzero(m.lane_succ[:, k] >= 0)
+        succ[a, m.lane_succ[a, k]] = True
+    two = succ | ((succ.astype(np.int32) @ succ.astype(np.int32)) > 0)
+    roads = np.zeros((m.num_roads, m.num_roads), bool)
+    a, b = np.nonzero(succ)
+    roads[m.lane_road[a], m.lane_road[b]] = True
+    roads |= roads.T
+    return two | two.T | roads[m.lane_road[:, None], m.lane_road[None, :]]
 
 
 def conflict_zones(m: RoadMap, zone_margin_m: float, sample_step_m: float) -> list[Zone]:
@@ -137,9 +130,8 @@ def conflict_zones(m: RoadMap, zone_margin_m: float, sample_step_m: float) -> li
     reach = body_reach_m(m)
     start, end, _, _ = lane_ends(m)
     linked = _linked(m)
-    pairs = np.array(
-        sorted(cKDTree(xy).query_pairs(2.0 * float(reach.max()) + sample_step_m)), np.int64
-    ).reshape(-1, 2)
+    radius = 2.0 * float(reach.max()) + sample_step_m
+    pairs = cKDTree(xy).query_pairs(radius, output_type="ndarray").astype(np.int64).reshape(-1, 2)
     la, lb = lane_of[pairs[:, 0]], lane_of[pairs[:, 1]]
     dist = np.hypot(*(xy[pairs[:, 0]] - xy[pairs[:, 1]]).T)
     keep = (m.lane_road[la] != m.lane_road[lb]) & (dist < reach[la] + reach[lb] + sample_step_m)
@@ -155,7 +147,7 @@ def conflict_zones(m: RoadMap, zone_margin_m: float, sample_step_m: float) -> li
         if group.size == 0:
             continue
         a, b = int(la[group[0]]), int(lb[group[0]])
-        if (a, b) in linked:
+        if linked[a, b]:
             continue
         ia, ib = pairs[group, 0], pairs[group, 1]
         ua = np.unique(ia)

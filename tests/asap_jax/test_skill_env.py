@@ -167,3 +167,18 @@ def test_skill_env_entry_points_check_the_action_and_the_key(base):
         envs.VmapWrapper(senv).step, jax.random.split(key), batch, jnp.zeros((2, 3)), params
     )
     chex.assert_shape(out[2], (2,))
+
+
+def test_junction_skill_id_passes_the_gymnasium_checker():
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+
+    import asap_jax
+
+    env = gymnasium.make("asap_jax/RoundaboutSkill-v0", num_maps=1)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(np.zeros(4, np.float32))
+    assert set(asap_jax.SKILL_GYM_IDS) >= {"asap_jax/RoundaboutSkill-v0"}
+    assert env.action_space.shape == (4,) and np.isfinite(reward)
+    assert info["trajectory"].shape == (10, 2)
