@@ -65,6 +65,7 @@ def render_rgb(
     trajectory: jax.Array | None = None,
     size_px: int = 400,
     meters_per_px: float = 0.25,
+    road_image: jax.Array | None = None,
 ) -> jax.Array:
     """Top-down RGB frame of one scene, ego-centred with its heading up.
 
@@ -79,6 +80,8 @@ def render_rgb(
         size_px: image side in pixels.
         meters_per_px: ground resolution, m/px (the default 400 px × 0.25 m/px spans 100 m, the
             BEV's window).
+        road_image: (size_px, size_px, 3) uint8 background and road already drawn, for scenes
+            whose road is not the highway's ``state.road`` (the lane-graph scenarios).
 
     Returns:
         (size_px, size_px, 3) uint8: background, grey road, white lane lines (edges solid,
@@ -93,7 +96,8 @@ def render_rgb(
             )
     ego_xy = jnp.stack([state.ego.x, state.ego.y])
     heading = state.ego.heading
-    on_road, on_line = raster.road_masks(state.road, ego_xy, heading, size_px, meters_per_px)
+    if road_image is None:
+        on_road, on_line = raster.road_masks(state.road, ego_xy, heading, size_px, meters_per_px)
 
     traffic = state.traffic
     centres = raster.world_to_ego(ego_xy, heading, jnp.stack([traffic.x, traffic.y], axis=-1))
@@ -113,9 +117,12 @@ def render_rgb(
         config.ego_length_m, config.ego_width_m, size_px, meters_per_px
     )
 
-    image = jnp.broadcast_to(jnp.asarray(BACKGROUND, jnp.uint8), (size_px, size_px, 3))
-    image = _paint(image, on_road, ROAD)
-    image = _paint(image, on_line, LANE_LINE)
+    if road_image is None:
+        image = jnp.broadcast_to(jnp.asarray(BACKGROUND, jnp.uint8), (size_px, size_px, 3))
+        image = _paint(image, on_road, ROAD)
+        image = _paint(image, on_line, LANE_LINE)
+    else:
+        image = jnp.asarray(road_image, jnp.uint8)
     image = _paint(image, cars > 0, TRAFFIC)
     image = _paint(image, jnp.asarray(ego_body), EGO)
 

@@ -382,6 +382,36 @@ class JunctionEnv:
         )
         return render_bev(self.config, state, road_plane=road)
 
+    def render_rgb(
+        self,
+        state: JunctionState,
+        *,
+        trajectory: jax.Array | None = None,
+        size_px: int = 400,
+        meters_per_px: float = 0.25,
+    ) -> jax.Array:
+        """Top-down RGB frame (S, S, 3) uint8 as ``envs.render.render_rgb``, on the lane graph.
+
+        The road comes from the bank's pre-rendered images (``envs.lanegraph.render.road_rgb``:
+        route roads blue, other roads grey, lane lines white); traffic, the ego and an optional
+        (T, ≥ 2) planned trajectory are drawn on top.
+        """
+        from envs.lanegraph.render import road_rgb
+        from envs.render import render_rgb
+
+        ego_xy = jnp.stack([state.ego.x, state.ego.y])
+        road = road_rgb(
+            self.road_images, state.map_id, ego_xy, state.ego.heading, size_px, meters_per_px
+        )
+        return render_rgb(
+            self.config,
+            state,
+            trajectory=trajectory,
+            size_px=size_px,
+            meters_per_px=meters_per_px,
+            road_image=road,
+        )
+
     def vector_observation(self, state: JunctionState) -> jax.Array:
         """Vector observation, float32 of length 7 + 5 K, the highway's layout on the route.
 

@@ -23,7 +23,7 @@ from envs.lanegraph.network import RoadMap
 
 BACKGROUND = highway_render.BACKGROUND
 ROAD = highway_render.ROAD
-ROUTE = (92, 128, 178)  # route roads
+ROUTE = (104, 132, 112)  # route roads (green-grey: traffic is blue)
 BROKEN_LINE = highway_render.LANE_LINE
 CONTINUOUS_LINE = (240, 196, 40)  # yellow centre and island lines
 SIDE_LINE = (230, 230, 230)  # curbs
