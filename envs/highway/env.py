@@ -91,21 +91,12 @@ class HighwayEnv:
     @property
     def observation_shape(self) -> tuple[int, ...] | dict[str, tuple[int, ...]]:
         """Shape of one observation (a dict of shapes in ``"both"`` mode)."""
-        bev = (self.config.bev.size_px, self.config.bev.size_px, 5)
-        if self.config.observation == "vector":
-            return (self.vector_size,)
-        if self.config.observation == "bev":
-            return bev
-        return {"vector": (self.vector_size,), "bev": bev}
+        return observation_spec(self.config, self.vector_size)[0]
 
     @property
     def observation_dtype(self) -> Any:
         """dtype of one observation (float32 vector, uint8 BEV; a dict in ``"both"`` mode)."""
-        if self.config.observation == "vector":
-            return jnp.float32
-        if self.config.observation == "bev":
-            return jnp.uint8
-        return {"vector": jnp.float32, "bev": jnp.uint8}
+        return observation_spec(self.config, self.vector_size)[1]
 
     def default_params(self) -> EnvParams:
         """Default traced parameters."""
@@ -217,13 +208,7 @@ class HighwayEnv:
         ``ego_max_speed * dt``, so the ego speed stays within [0, ego_max_speed].
         """
         validation.check_key("HighwayEnv.step_to", key)
-        position = jnp.asarray(position)
-        if position.shape != (2,) or not jnp.issubdtype(position.dtype, jnp.floating):
-            raise ValueError(
-                "HighwayEnv.step_to: position must be one float world position of shape (2,) "
-                f"[x, y] in m; got shape {position.shape}, dtype {position.dtype}. Batch with "
-                "jax.vmap."
-            )
+        position = check_position("HighwayEnv.step_to", position)
         state, reward, terminated, truncated, info = self.transition(
             key, state, lambda ego: ego_lib.follow_pose(self.config, ego, position), params
         )
@@ -278,30 +263,13 @@ class HighwayEnv:
         )
         # 5. The new state; a finished episode stays frozen and earns nothing.
         new_state = _advance(state, ego, traffic, events, units, passed)
-        frozen = state.done
-        new_state = jax.tree_util.tree_map(
-            lambda old, new: jnp.where(frozen, old, new), state, new_state
-        )
-        reward = jnp.where(frozen, 0.0, sum(terms.values()))
-        terms = {k: jnp.where(frozen, 0.0, v) for k, v in terms.items()}
-        # 6. Flags and info of the new state.
-        terminated, truncated = self.end_flags(new_state)
-        info = {
-            "reward_terms": terms,
-            "metrics": self.metrics(new_state),
-            "crashed": new_state.crashed,
-            "out_of_road": new_state.out_of_road,
-            "arrived": new_state.arrived,
-            "timeout": self.timed_out(new_state),
-        }
-        return new_state, reward, terminated, truncated, info
+        return finish_transition(self, state, new_state, terms)
 
     # ------------------------------------------------------------------ episode bookkeeping
 
     def timed_out(self, state: EnvState) -> jax.Array:
         """Whether the episode hit its time limit without another ending, ()."""
-        terminal = state.crashed | state.out_of_road | state.arrived
-        return events_lib.time_limit_reached(state.step, state.time_limit, terminal)
+        return episode_timed_out(state)
 
     def scene(self, state: EnvState) -> EnvState:
         """The highway scene of ``state``: the state itself."""
@@ -309,11 +277,7 @@ class HighwayEnv:
 
     def end_flags(self, state: EnvState) -> tuple[jax.Array, jax.Array]:
         """``(terminated, truncated)`` of ``state`` (the time limit truncates unless configured)."""
-        terminal = state.crashed | state.out_of_road | state.arrived
-        timed_out = self.timed_out(state)
-        if self.config.timeout_is_terminal:
-            return terminal | timed_out, jnp.zeros((), bool)
-        return terminal, timed_out
+        return episode_end_flags(state, self.config.timeout_is_terminal)
 
     def metrics(self, state: EnvState) -> dict[str, jax.Array]:
         """Episode metrics so far (final on the episode's last step).
@@ -327,16 +291,7 @@ class HighwayEnv:
         ego_s, _ = road_lib.to_frenet(state.road, jnp.stack([state.ego.x, state.ego.y]))
         route = state.road.length - c.arrival_margin_m - state.start_s
         completion = jnp.clip((ego_s - state.start_s) / route, 0.0, 1.0)
-        completion = jnp.where(state.arrived, 1.0, completion)
-        f32 = jnp.float32
-        return {
-            "success": (state.arrived & ~state.crashed & ~state.out_of_road).astype(f32),
-            "road_completion": completion.astype(f32),
-            "collision": (state.crashed | state.out_of_road).astype(f32),
-            "passed_cars": state.passed_count.astype(f32),
-            "timeout": self.timed_out(state).astype(f32),
-            "mean_speed": (state.speed_sum / jnp.maximum(state.step, 1)).astype(f32),
-        }
+        return episode_metrics(state, completion)
 
     # ------------------------------------------------------------------ observation
 
@@ -393,6 +348,92 @@ def _advance(
     )
 
 
+def finish_transition(
+    env: Any, state: Any, new_state: Any, terms: dict[str, jax.Array]
+) -> tuple[Any, jax.Array, jax.Array, jax.Array, dict]:
+    """The end of every scene ``transition``: freeze a finished episode, sum the reward, build
+    the flags and ``info``.
+
+    A step on a finished episode (``state.done``) keeps ``state`` and earns nothing.
+
+    Args:
+        env: the scene environment (its ``end_flags``, ``metrics`` and ``timed_out``).
+        state: the state before the step.
+        new_state: the state after it.
+        terms: the step's reward terms, name → () float32.
+
+    Returns:
+        ``(state, reward, terminated, truncated, info)`` as ``SceneEnv.transition``.
+    """
+    frozen = state.done
+    new_state = jax.tree_util.tree_map(
+        lambda old, new: jnp.where(frozen, old, new), state, new_state
+    )
+    reward = jnp.where(frozen, 0.0, sum(terms.values()))
+    terms = {k: jnp.where(frozen, 0.0, v) for k, v in terms.items()}
+    terminated, truncated = env.end_flags(new_state)
+    info = {
+        "reward_terms": terms,
+        "metrics": env.metrics(new_state),
+        "crashed": new_state.crashed,
+        "out_of_road": new_state.out_of_road,
+        "arrived": new_state.arrived,
+        "timeout": env.timed_out(new_state),
+    }
+    return new_state, reward, terminated, truncated, info
+
+
+def check_position(owner: str, position: Any) -> jax.Array:
+    """A (2,) float world position for ``step_to``, else a ``ValueError`` naming ``owner``."""
+    position = jnp.asarray(position)
+    if position.shape != (2,) or not jnp.issubdtype(position.dtype, jnp.floating):
+        raise ValueError(
+            f"{owner}: position must be one float world position of shape (2,) [x, y] in m; "
+            f"got shape {position.shape}, dtype {position.dtype}. Batch with jax.vmap."
+        )
+    return position
+
+
+def observation_spec(config: Any, vector_size: int) -> tuple[Any, Any]:
+    """``(shape, dtype)`` of one observation of ``config.observation`` mode (dicts in "both")."""
+    bev = (config.bev.size_px, config.bev.size_px, 5)
+    if config.observation == "vector":
+        return (vector_size,), jnp.float32
+    if config.observation == "bev":
+        return bev, jnp.uint8
+    return {"vector": (vector_size,), "bev": bev}, {"vector": jnp.float32, "bev": jnp.uint8}
+
+
+def episode_timed_out(state: Any) -> jax.Array:
+    """() bool, the time limit ended the episode (``state.step`` reached ``state.time_limit``
+    without a crash, leaving the road or arrival)."""
+    terminal = state.crashed | state.out_of_road | state.arrived
+    return events_lib.time_limit_reached(state.step, state.time_limit, terminal)
+
+
+def episode_end_flags(state: Any, timeout_is_terminal: bool) -> tuple[jax.Array, jax.Array]:
+    """``(terminated, truncated)``: the time limit truncates unless ``timeout_is_terminal``."""
+    terminal = state.crashed | state.out_of_road | state.arrived
+    timed_out = episode_timed_out(state)
+    if timeout_is_terminal:
+        return terminal | timed_out, jnp.zeros((), bool)
+    return terminal, timed_out
+
+
+def episode_metrics(state: Any, completion: jax.Array) -> dict[str, jax.Array]:
+    """The episode metrics (``METRIC_NAMES``) of a scene state, given its road completion."""
+    completion = jnp.where(state.arrived, 1.0, completion)
+    f32 = jnp.float32
+    return {
+        "success": (state.arrived & ~state.crashed & ~state.out_of_road).astype(f32),
+        "road_completion": completion.astype(f32),
+        "collision": (state.crashed | state.out_of_road).astype(f32),
+        "passed_cars": state.passed_count.astype(f32),
+        "timeout": episode_timed_out(state).astype(f32),
+        "mean_speed": (state.speed_sum / jnp.maximum(state.step, 1)).astype(f32),
+    }
+
+
 def vector_observation(config: HighwayConfig, state: EnvState) -> jax.Array:
     """Compact vector observation, float32 of length 7 + 5 K.
 
@@ -420,6 +461,21 @@ def vector_observation(config: HighwayConfig, state: EnvState) -> jax.Array:
             1.0 - state.step / jnp.maximum(state.time_limit, 1),
         ]
     )
+    return jnp.concatenate([ego_feat, nearest_vehicle_features(config, ego, traffic)]).astype(
+        jnp.float32
+    )
+
+
+def nearest_vehicle_features(config: Any, ego: Ego, traffic: Any) -> jax.Array:
+    """(5 K,) float32: the K = ``num_nearest`` nearest valid vehicles within
+    ``perception_range_m``, nearest first, each [present, dx / R, dy / R, relative heading (rad),
+    speed / v_max] in the ego frame (x ahead, y left, R the perception range); absent slots 0.
+
+    Args:
+        config: static config (``num_nearest``, ``perception_range_m``, ``ego_max_speed``).
+        ego: the ego (world frame).
+        traffic: (N,) vehicles with world ``x``, ``y``, ``heading``, ``speed`` and ``valid``.
+    """
     dx, dy = traffic.x - ego.x, traffic.y - ego.y
     cos, sin = jnp.cos(ego.heading), jnp.sin(ego.heading)
     fx, fy = cos * dx + sin * dy, -sin * dx + cos * dy
@@ -442,4 +498,4 @@ def vector_observation(config: HighwayConfig, state: EnvState) -> jax.Array:
     feats = feats * visible[nearest][:, None]
     if k < config.num_nearest:
         feats = jnp.concatenate([feats, jnp.zeros((config.num_nearest - k, VEHICLE_FEATURES))])
-    return jnp.concatenate([ego_feat, feats.reshape(-1)]).astype(jnp.float32)
+    return feats.reshape(-1)

@@ -39,7 +39,17 @@ from envs.geometry import box_corners
 from envs.highway import events as highway_events
 from envs.highway import reward as reward_lib
 from envs.highway.config import EnvParams, default_params
-from envs.highway.env import EGO_FEATURES, VEHICLE_FEATURES
+from envs.highway.env import (
+    EGO_FEATURES,
+    VEHICLE_FEATURES,
+    check_position,
+    episode_end_flags,
+    episode_metrics,
+    episode_timed_out,
+    finish_transition,
+    nearest_vehicle_features,
+    observation_spec,
+)
 from envs.highway.state import Ego
 from envs.junction import events as events_lib
 from envs.junction import route as route_lib
@@ -111,21 +121,12 @@ class JunctionEnv:
     @property
     def observation_shape(self) -> tuple[int, ...] | dict[str, tuple[int, ...]]:
         """Shape of one observation (a dict of shapes in ``"both"`` mode)."""
-        bev = (self.config.bev.size_px, self.config.bev.size_px, 5)
-        if self.config.observation == "vector":
-            return (self.vector_size,)
-        if self.config.observation == "bev":
-            return bev
-        return {"vector": (self.vector_size,), "bev": bev}
+        return observation_spec(self.config, self.vector_size)[0]
 
     @property
     def observation_dtype(self) -> Any:
         """dtype of one observation (float32 vector, uint8 BEV; a dict in ``"both"`` mode)."""
-        if self.config.observation == "vector":
-            return jnp.float32
-        if self.config.observation == "bev":
-            return jnp.uint8
-        return {"vector": jnp.float32, "bev": jnp.uint8}
+        return observation_spec(self.config, self.vector_size)[1]
 
     def default_params(self) -> EnvParams:
         """Default traced parameters with the scenario's destination bonus."""
@@ -221,13 +222,7 @@ class JunctionEnv:
     ) -> tuple[Any, JunctionState, jax.Array, jax.Array, jax.Array, dict]:
         """Advance one ``dt`` moving the ego to ``position`` (2,) in world m (skill execution)."""
         validation.check_key("JunctionEnv.step_to", key)
-        position = jnp.asarray(position)
-        if position.shape != (2,) or not jnp.issubdtype(position.dtype, jnp.floating):
-            raise ValueError(
-                "JunctionEnv.step_to: position must be one float world position of shape (2,) "
-                f"[x, y] in m; got shape {position.shape}, dtype {position.dtype}. Batch with "
-                "jax.vmap."
-            )
+        position = check_position("JunctionEnv.step_to", position)
         state, reward, terminated, truncated, info = self.transition(
             key, state, lambda ego: ego_lib.follow_pose(self.config, ego, position), params
         )
@@ -301,29 +296,13 @@ class JunctionEnv:
             arrived=arrived,
             done=events.done,
         )
-        frozen = state.done
-        new_state = jax.tree_util.tree_map(
-            lambda old, new: jnp.where(frozen, old, new), state, new_state
-        )
-        reward = jnp.where(frozen, 0.0, sum(terms.values()))
-        terms = {k: jnp.where(frozen, 0.0, v) for k, v in terms.items()}
-        terminated, truncated = self.end_flags(new_state)
-        info = {
-            "reward_terms": terms,
-            "metrics": self.metrics(new_state),
-            "crashed": new_state.crashed,
-            "out_of_road": new_state.out_of_road,
-            "arrived": new_state.arrived,
-            "timeout": self.timed_out(new_state),
-        }
-        return new_state, reward, terminated, truncated, info
+        return finish_transition(self, state, new_state, terms)
 
     # ------------------------------------------------------------------ episode bookkeeping
 
     def timed_out(self, state: JunctionState) -> jax.Array:
         """Whether the episode hit its time limit without another ending, ()."""
-        terminal = state.crashed | state.out_of_road | state.arrived
-        return highway_events.time_limit_reached(state.step, state.time_limit, terminal)
+        return episode_timed_out(state)
 
     def scene(self, state: JunctionState) -> JunctionState:
         """The scene of ``state``: the state itself."""
@@ -331,26 +310,13 @@ class JunctionEnv:
 
     def end_flags(self, state: JunctionState) -> tuple[jax.Array, jax.Array]:
         """``(terminated, truncated)`` of ``state``."""
-        terminal = state.crashed | state.out_of_road | state.arrived
-        timed_out = self.timed_out(state)
-        if self.config.timeout_is_terminal:
-            return terminal | timed_out, jnp.zeros((), bool)
-        return terminal, timed_out
+        return episode_end_flags(state, self.config.timeout_is_terminal)
 
     def metrics(self, state: JunctionState) -> dict[str, jax.Array]:
         """Episode metrics so far, as the highway's (``road_completion`` along the route)."""
         route = self.bank.route_length[state.map_id] - ARRIVAL_MARGIN_M - state.start_s
         completion = jnp.clip((state.route_s - state.start_s) / route, 0.0, 1.0)
-        completion = jnp.where(state.arrived, 1.0, completion)
-        f32 = jnp.float32
-        return {
-            "success": (state.arrived & ~state.crashed & ~state.out_of_road).astype(f32),
-            "road_completion": completion.astype(f32),
-            "collision": (state.crashed | state.out_of_road).astype(f32),
-            "passed_cars": state.passed_count.astype(f32),
-            "timeout": self.timed_out(state).astype(f32),
-            "mean_speed": (state.speed_sum / jnp.maximum(state.step, 1)).astype(f32),
-        }
+        return episode_metrics(state, completion)
 
     # ------------------------------------------------------------------ observation
 
@@ -440,35 +406,9 @@ class JunctionEnv:
                 1.0 - state.step / jnp.maximum(state.time_limit, 1),
             ]
         )
-        return jnp.concatenate([ego_feat, _nearest_features(c, ego, state.traffic)]).astype(
+        return jnp.concatenate([ego_feat, nearest_vehicle_features(c, ego, state.traffic)]).astype(
             jnp.float32
         )
-
-
-def _nearest_features(config: JunctionConfig, ego: Ego, traffic) -> jax.Array:
-    """(5 K,) the K nearest visible vehicles in the ego frame, as the highway's observation."""
-    dx, dy = traffic.x - ego.x, traffic.y - ego.y
-    cos, sin = jnp.cos(ego.heading), jnp.sin(ego.heading)
-    fx, fy = cos * dx + sin * dy, -sin * dx + cos * dy
-    dist = jnp.hypot(dx, dy)
-    visible = traffic.valid & (dist <= config.perception_range_m)
-    k = min(config.num_nearest, traffic.x.shape[0])
-    _, nearest = jax.lax.top_k(-jnp.where(visible, dist, jnp.inf), k)
-    r = config.perception_range_m
-    dh = traffic.heading - ego.heading
-    feats = jnp.stack(
-        [
-            jnp.ones_like(fx),
-            fx / r,
-            fy / r,
-            jnp.arctan2(jnp.sin(dh), jnp.cos(dh)),
-            traffic.speed / config.ego_max_speed,
-        ],
-        axis=-1,
-    )[nearest]
-    feats = feats * visible[nearest][:, None]
-    pad = config.num_nearest - k
-    return jnp.pad(feats, ((0, pad), (0, 0))).reshape(-1)
 
 
 def _update_passed(config, bank, m, loc, ego, traffic):
