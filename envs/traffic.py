@@ -110,7 +110,14 @@ def mobil_accepts(
     return safe & (gain > gain_threshold)
 
 
-def _idm(params: EnvParams, speed, desired, gap, approach):
+def idm_from_params(
+    params: EnvParams,
+    speed: jax.Array,
+    desired: jax.Array,
+    gap: jax.Array,
+    approach: jax.Array,
+) -> jax.Array:
+    """``idm_acceleration`` with the gains of ``params`` (m/s², arguments in m and m/s)."""
     return idm_acceleration(
         speed,
         desired,
@@ -197,7 +204,7 @@ def _scene_with_ego(
 
 def _idm_behind(params: EnvParams, scene: _Scene, leader, gap, speed, desired_speed):
     """IDM acceleration (m/s²) at ``speed`` behind scene entry ``leader`` (-1: none)."""
-    return _idm(params, speed, desired_speed, gap, speed - _gather(scene.v, leader, 0.0))
+    return idm_from_params(params, speed, desired_speed, gap, speed - _gather(scene.v, leader, 0.0))
 
 
 def _mobil_lane_changes(
@@ -235,7 +242,7 @@ def _mobil_lane_changes(
     own_lead, own_gap = in_lane.leader[:n], in_lane.leader_gap[:n]
     v_of, des_of = _gather(scene.v, of, 0.0), _gather(scene.desired, of, 1.0)
     # Old follower: behind this vehicle now, behind this vehicle's leader after the change.
-    a_of_old = _idm(params, v_of, des_of, of_gap, v_of - traffic.speed)
+    a_of_old = idm_from_params(params, v_of, des_of, of_gap, v_of - traffic.speed)
     gap_of_new = jnp.where(own_lead >= 0, of_gap + own_gap + traffic.length, 2 * FAR_M)
     a_of_new = _idm_behind(params, scene, own_lead, gap_of_new, v_of, des_of)
 
@@ -251,7 +258,7 @@ def _mobil_lane_changes(
         v_nf, des_nf = _gather(scene.v, nf, 0.0), _gather(scene.desired, nf, 1.0)
         gap_nf_old = jnp.where(lead >= 0, nf_gap + lead_gap + traffic.length, 2 * FAR_M)
         a_nf_old = _idm_behind(params, scene, lead, gap_nf_old, v_nf, des_nf)
-        a_nf_new = _idm(params, v_nf, des_nf, nf_gap, v_nf - traffic.speed)
+        a_nf_new = idm_from_params(params, v_nf, des_nf, nf_gap, v_nf - traffic.speed)
         has_nf, has_of = nf >= 0, of >= 0
         accept = mobil_accepts(
             a_new,

@@ -34,7 +34,6 @@ from envs.highway.config import VEHICLE_TYPE_PROBS, VEHICLE_TYPES, EnvParams
 from envs.lanegraph.geometry import pose_xp, project_xp, wrap_to_pi
 from envs.lanegraph.traffic_tables import TrafficTables
 from envs.spawn import spawn_spacing
-from envs.traffic import idm_acceleration
 
 JunctionRule = Literal["yield", "none"]
 KEY_S_OFFSET_M = 128.0  # m, keys hold s in [−128, 32640) m
@@ -171,20 +170,6 @@ def check_max_vehicles(tables: TrafficTables, max_vehicles: int) -> None:
 
 def _is_concrete(x: Any) -> bool:
     return not isinstance(x, jax.core.Tracer)
-
-
-def _idm(params: EnvParams, v, v0, gap, approach):
-    return idm_acceleration(
-        v,
-        v0,
-        gap,
-        approach,
-        accel_max=params.idm_accel_max,
-        decel_comfort=params.idm_decel_comfort,
-        min_gap=params.idm_min_gap,
-        time_headway=params.idm_time_headway,
-        delta=params.idm_delta,
-    )
 
 
 def _pose(bank, map_id, lane, s, d):

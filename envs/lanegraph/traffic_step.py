@@ -59,14 +59,13 @@ from envs.lanegraph.traffic import (
     GraphEgo,
     GraphTraffic,
     GraphTrafficConfig,
-    _idm,
     _pose,
     _project,
     _world,
 )
 from envs.lanegraph.traffic_tables import TrafficTables
 from envs.neighbours import FAR_M
-from envs.traffic import mobil_accepts
+from envs.traffic import idm_from_params, mobil_accepts
 
 CREEP_SPEED = 1.4  # m/s, lateral motion of a standing vehicle as if it crept at 5 km/h
 EGO_LANES = 2  # lanes the ego is entered on (those its body overlaps, nearest first)
@@ -423,17 +422,19 @@ def step_graph_traffic(
     stops.append(jnp.where(end_stop, lane_len - front - early, FAR_M))
 
     # IDM over every leader and stop.
-    accel = _idm(params, v, desired, FAR_M, 0.0)
+    accel = idm_from_params(params, v, desired, FAR_M, 0.0)
     max_adv = jnp.full((n,), FAR_M)
     for j, gap in leaders:
         has = (j >= 0) & (gap < c.leader_range_m)
-        a = _idm(params, v, desired, jnp.where(has, gap, FAR_M), v - _gather(all_speed, j, 0.0))
+        a = idm_from_params(
+            params, v, desired, jnp.where(has, gap, FAR_M), v - _gather(all_speed, j, 0.0)
+        )
         accel = jnp.minimum(accel, a)
         max_adv = jnp.minimum(max_adv, jnp.where(has, gap - 0.05, FAR_M))
     for dist in stops:
         has = dist < FAR_M
         gap = dist + params.idm_min_gap
-        a = _idm(params, v, desired, jnp.where(has, jnp.maximum(gap, 0.0), FAR_M), v)
+        a = idm_from_params(params, v, desired, jnp.where(has, jnp.maximum(gap, 0.0), FAR_M), v)
         accel = jnp.minimum(accel, a)
         max_adv = jnp.minimum(max_adv, jnp.where(has, dist, FAR_M))
 
@@ -597,19 +598,19 @@ def _lane_changes(
     fol_gap = jnp.where(jf >= 0, t_s - sf - 0.5 * (length + _gather(all_len, jf, 0.0)), FAR_M)
     desired_t = state.lane_speeds[jnp.clip(bank.lane_idx[m, safe_t], 0, 5)]
     v_l, v_f = _gather(all_speed, jl, 0.0), _gather(all_speed, jf, 0.0)
-    a_new = _idm(params, v, desired_t, lead_gap, v - v_l)
+    a_new = idm_from_params(params, v, desired_t, lead_gap, v - v_l)
     des_f = jnp.where(jf >= 0, desired_t, 1.0)
     gap_nf_old = jnp.where(jl >= 0, fol_gap + lead_gap + length, FAR_M)
-    a_nf_old = _idm(params, v_f, des_f, gap_nf_old, v_f - v_l)
-    a_nf_new = _idm(params, v_f, des_f, fol_gap, v_f - v)
+    a_nf_old = idm_from_params(params, v_f, des_f, gap_nf_old, v_f - v_l)
+    a_nf_new = idm_from_params(params, v_f, des_f, fol_gap, v_f - v)
     # Old follower: the entry before this vehicle on its own lane.
     jo, so = _entry(scene, scene.rank[ids] - 1, lane)
     v_o = _gather(all_speed, jo, 0.0)
     jo_gap = jnp.where(jo >= 0, s - so - 0.5 * (length + _gather(all_len, jo, 0.0)), FAR_M)
     j0, s0 = _entry(scene, scene.rank[ids] + 1, lane)
     own_gap = jnp.where(j0 >= 0, s0 - s - 0.5 * (length + _gather(all_len, j0, 0.0)), FAR_M)
-    a_of_old = _idm(params, v_o, desired, jo_gap, v_o - v)
-    a_of_new = _idm(
+    a_of_old = idm_from_params(params, v_o, desired, jo_gap, v_o - v)
+    a_of_new = idm_from_params(
         params,
         v_o,
         desired,

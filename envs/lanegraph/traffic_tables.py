@@ -111,11 +111,6 @@ class TrafficTables:
         return int(self.slot_lane.shape[0])
 
     @property
-    def num_clusters(self) -> int:
-        """Padded clusters per map."""
-        return int(self.cluster_class.shape[1])
-
-    @property
     def max_spawned(self) -> int:
         """Most vehicles any map spawns (Σ block quotas): the least ``max_vehicles``."""
         return int(np.max(np.sum(np.asarray(self.block_quota), axis=1)))

@@ -252,18 +252,6 @@ def build_clusters(
     )
 
 
-def describe_clusters(cl: Clusters) -> str:
-    """One line of sizes, for inspection."""
-    per_lane = max((len(c) for c in cl.lane_clusters), default=0)
-    foes = max((len(f) for f in cl.cluster_foes), default=0)
-    kinds = np.bincount([z.kind for z in cl.zones], minlength=3)
-    return (
-        f"{len(cl.zones)} zones (merge {kinds[0]}, diverge {kinds[1]}, cross {kinds[2]}), "
-        f"{len(cl.cluster_lane)} clusters, ≤ {per_lane} per lane, ≤ {foes} foes each, "
-        f"longest {max((hi - lo for lo, hi in cl.cluster_span), default=0.0):.1f} m"
-    )
-
-
 def cluster_chains(
     m: RoadMap, cl: Clusters, cluster_gap_m: float, max_members: int = 8
 ) -> tuple[list[list[list[int]]], np.ndarray, np.ndarray]:

@@ -257,3 +257,5 @@ def test_none_rule_runs_without_yielding(world):
     run = rollout(bank, tables, n, GraphTrafficConfig(junction_rule="none"), 300)
     _, traj = run(jax.random.split(jax.random.key(1), 4), jnp.arange(4) % bank.num_maps)
     assert np.all(np.isfinite(np.asarray(traj.s)))
+    # MetaDrive's rule: nobody yields, so traffic drives through traffic at merges and crossings.
+    assert overlaps(traj).any()
