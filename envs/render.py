@@ -161,14 +161,20 @@ def write_episode_gif(
         fps: frames per second (the env's 0.1 s step plays in real time at 10).
 
     Returns:
-        The path written, as a string.
+        The path written, as a string. The file is replaced atomically.
     """
     import imageio.v3 as iio
 
     path = os.fspath(path)
     if path.lower().endswith(".mp4"):
         return write_episode_mp4(frames, path, fps)
-    iio.imwrite(path, _as_frames(frames), extension=".gif", duration=1000.0 / fps, loop=0)
+    from asap_jax.io import write_bytes_atomic
+
+    # Encoded in memory and renamed into place: a kill mid-write leaves the old file or none.
+    data = iio.imwrite(
+        "<bytes>", _as_frames(frames), extension=".gif", duration=1000.0 / fps, loop=0
+    )
+    write_bytes_atomic(path, data)
     return path
 
 
