@@ -19,6 +19,8 @@ from envs.highway.config import BEVConfig, EnvParams, HighwayConfig, Observation
 from envs.lanegraph.bank import SCENARIOS, Scenario
 
 JunctionRule = Literal["yield", "none"]
+ProgressRule = Literal["route", "lane"]
+PROGRESS_RULES = ("route", "lane")
 DESTINATION_BONUS = {"roundabout": 0.0, "intersection": 1.0}  # RV27, RV215
 # Fields shared with the highway, validated by ``HighwayConfig`` itself.
 _SHARED = (
@@ -69,6 +71,15 @@ class JunctionConfig:
         bev: raster geometry (as the highway's).
         perception_range_m: vision range of the vector observation and passed-cars count, m.
         road_image_resolution_m: resolution of the pre-rendered road images of the BEV, m/px.
+        event_every_steps: events are decided every this many simulation steps. 1 (default)
+            decides crash, out of road, arrival and the time limit after every step. The skill
+            horizon (10) reproduces the original's end-of-skill checks: a crash or an arrival at
+            any step since the last check is latched and counts at the check, out of road and
+            the time limit are read at the check only, and the episode ends only there.
+        progress_rule: "route" (default): +1 per 10 m of distance along the route, per step.
+            "lane" (the original): at every check, the distance gained since the previous check
+            measured on the ego's current lane (both positions projected on it) is added up, and
+            the reward is +1 per 10 m of that sum.
     """
 
     scenario: Scenario = "roundabout"
@@ -96,6 +107,8 @@ class JunctionConfig:
     bev: BEVConfig = BEVConfig()
     perception_range_m: float = 50.0
     road_image_resolution_m: float = 0.25
+    event_every_steps: int = 1
+    progress_rule: ProgressRule = "route"
 
     def __post_init__(self):
         owner = "JunctionConfig"
@@ -104,6 +117,16 @@ class JunctionConfig:
         validation.check_int(owner, "num_maps", self.num_maps, lo=1, hi=1000)
         validation.check_int(owner, "map_seed", self.map_seed, lo=0, hi=2**31 - 1)
         validation.check_int(owner, "max_vehicles", self.max_vehicles, lo=0, hi=4096)
+        validation.check_int(
+            owner,
+            "event_every_steps",
+            self.event_every_steps,
+            lo=1,
+            hi=1000,
+            what="an integer number of simulation steps (the skill horizon reproduces the "
+            "original's end-of-skill checks)",
+        )
+        validation.check_choice(owner, "progress_rule", self.progress_rule, PROGRESS_RULES)
         validation.check_number(owner, "traffic_density", self.traffic_density, lo=0.0, hi=1.0)
         validation.check_number(
             owner,

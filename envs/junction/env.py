@@ -20,8 +20,10 @@ scene, every simulation step:
   back below a multiple), passed cars, the destination bonus (0 roundabout, +1 intersection),
   crash and out-of-road penalties.
 
-The original checks events only at the end of each skill and measures progress on the current
-lane; here both are per simulation step on the route (README, fidelity table).
+The original decides events only at the end of each skill and measures progress on the current
+lane; here both are per simulation step on the route by default, and
+``JunctionConfig(event_every_steps=10, progress_rule="lane")`` reproduces the original
+(README, fidelity table).
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ from envs.junction import route as route_lib
 from envs.junction.config import JunctionConfig, scenario_params
 from envs.junction.state import JunctionState
 from envs.lanegraph import bank as bank_lib
-from envs.lanegraph.geometry import lane_heading, lane_pose
+from envs.lanegraph.geometry import lane_heading, lane_pose, lane_project
 from envs.lanegraph.traffic import (
     GraphEgo,
     GraphTrafficConfig,
@@ -187,6 +189,10 @@ class JunctionEnv:
             out_of_road=false,
             arrived=false,
             done=false,
+            crash_latched=false,
+            arrival_latched=false,
+            check_xy=xy,
+            lane_progress_m=zero,
         )
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[Any, JunctionState]:
@@ -256,22 +262,33 @@ class JunctionEnv:
             GraphEgo(xy, ego.heading, ego.speed, c.ego_length_m, c.ego_width_m),
             config=self.traffic_config,
         )
-        # 3. Events on the new scene, this step counted.
-        crashed = highway_events.collides(c, ego, traffic)
+        # 3. Events on the new scene, this step counted (decided at checks, every k steps).
+        at_check = self._at_check(state.step + 1)
+        crash_latched = state.crash_latched | highway_events.collides(c, ego, traffic)
+        arrival_latched = state.arrival_latched | events_lib.arrived(bank, m, xy)
         corners = box_corners(
             ego.x, ego.y, ego.heading, jnp.asarray(c.ego_length_m), jnp.asarray(c.ego_width_m)
         )
-        out_of_road = events_lib.out_of_road(bank, m, loc, corners, ego.heading)["out_of_road"]
-        arrived = events_lib.arrived(bank, m, xy) & ~crashed & ~out_of_road
+        off_road = events_lib.out_of_road(bank, m, loc, corners, ego.heading)["out_of_road"]
+        crashed = at_check & crash_latched
+        out_of_road = at_check & off_road
+        arrived = at_check & arrival_latched & ~crashed & ~out_of_road
         failed = crashed | out_of_road
-        timed_out = highway_events.time_limit_reached(
+        timed_out = at_check & highway_events.time_limit_reached(
             state.step + 1, state.time_limit, failed | arrived
         )
         events = highway_events.Events(crashed, out_of_road, arrived, timed_out)
         # 4. Passed cars, progress and the reward terms.
         traffic = _update_passed(c, bank, m, loc, ego, traffic)
         passed = reward_lib.passed_count(traffic)
-        units = reward_lib.progress_units(params, loc.s_route, state.start_s)
+        lane_progress = state.lane_progress_m
+        if c.progress_rule == "lane":
+            lane_progress = lane_progress + jnp.where(
+                at_check, _lane_gain(bank, m, loc, state.check_xy, xy), 0.0
+            )
+            units = reward_lib.progress_units(params, lane_progress, jnp.zeros(()))
+        else:
+            units = reward_lib.progress_units(params, loc.s_route, state.start_s)
         terms = reward_lib.reward_terms(
             params, events, units - state.progress_units, passed - state.passed_count
         )
@@ -295,8 +312,17 @@ class JunctionEnv:
             out_of_road=out_of_road,
             arrived=arrived,
             done=events.done,
+            crash_latched=crash_latched & ~at_check,
+            arrival_latched=arrival_latched & ~at_check,
+            check_xy=jnp.where(at_check, xy, state.check_xy),
+            lane_progress_m=lane_progress,
         )
         return finish_transition(self, state, new_state, terms)
+
+    def _at_check(self, step: jax.Array) -> jax.Array:
+        """() bool, events are decided after simulation step ``step`` (1-based)."""
+        k = self.config.event_every_steps
+        return jnp.ones((), bool) if k == 1 else step % k == 0
 
     # ------------------------------------------------------------------ episode bookkeeping
 
@@ -409,6 +435,17 @@ class JunctionEnv:
         return jnp.concatenate([ego_feat, nearest_vehicle_features(c, ego, state.traffic)]).astype(
             jnp.float32
         )
+
+
+def _lane_gain(bank, m, loc, start_xy, xy):
+    """The original's progress of one skill, m: the skill's start and end positions projected on
+    the ego's current lane (a route lane; lane 0 of the current route road when the ego is on
+    none), end minus start."""
+    road = bank.ego_route[m, loc.route_idx]
+    lane = jnp.where(loc.lane >= 0, loc.lane, bank.road_lanes[m, jnp.maximum(road, 0), 0])
+    s_end, _ = lane_project(bank, m, lane, xy)
+    s_start, _ = lane_project(bank, m, lane, start_xy)
+    return s_end - s_start
 
 
 def _update_passed(config, bank, m, loc, ego, traffic):

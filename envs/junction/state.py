@@ -34,6 +34,12 @@ class JunctionState:
         passed_count: () int32 vehicles currently counted as passed.
         speed_sum: () sum of the ego's speeds over the episode's steps, m/s.
         crashed, out_of_road, arrived, done: () bool episode flags.
+        crash_latched, arrival_latched: () bool, a crash / an arrival happened since the last
+            event check (``JunctionConfig.event_every_steps``; always False when it is 1).
+        check_xy: (2,) ego world position at the last event check, m (the reset position at
+            first).
+        lane_progress_m: () progress summed over the checks on the current lane, m
+            (``progress_rule="lane"``; 0 otherwise).
     """
 
     map_id: jax.Array
@@ -54,3 +60,7 @@ class JunctionState:
     out_of_road: jax.Array
     arrived: jax.Array
     done: jax.Array
+    crash_latched: jax.Array
+    arrival_latched: jax.Array
+    check_xy: jax.Array
+    lane_progress_m: jax.Array
