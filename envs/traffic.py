@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from envs import road as road_lib
+from envs.fusion import materialize
 from envs.highway.config import EnvParams, HighwayConfig
 from envs.highway.state import Traffic
 from envs.neighbours import (
@@ -444,16 +445,19 @@ def step_traffic(
     valid = traffic.valid & (new_s - 0.5 * traffic.length < road.length)
     xy = road_lib.to_world(road, new_s, new_d)
     heading = road_lib.heading_at(road, new_s) + new_rel_heading
-    return traffic.replace(
-        s=new_s,
-        d=new_d,
-        x=xy[:, 0],
-        y=xy[:, 1],
-        heading=heading,
-        speed=speed,
-        accel=accel,
-        target_speed=lane_speeds[new_lane],
-        lane=new_lane,
-        decision_timer=timer,
-        valid=valid,
+    # Written once, not re-fused into every consumer of the new scene (``envs.fusion``).
+    return materialize(
+        traffic.replace(
+            s=new_s,
+            d=new_d,
+            x=xy[:, 0],
+            y=xy[:, 1],
+            heading=heading,
+            speed=speed,
+            accel=accel,
+            target_speed=lane_speeds[new_lane],
+            lane=new_lane,
+            decision_timer=timer,
+            valid=valid,
+        )
     )

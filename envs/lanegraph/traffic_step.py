@@ -49,6 +49,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from envs.fusion import materialize
 from envs.highway.config import EnvParams
 from envs.lanegraph.geometry import LINE_BROKEN, heading_xp, project_xp, wrap_to_pi
 from envs.lanegraph.traffic import (
@@ -508,7 +509,7 @@ def step_graph_traffic(
 
     xy, heading = _world(bank, m, lane3, s3, d3, psi)
     stopped = valid_new & (v_new < 0.1)
-    return state.replace(
+    new_state = state.replace(
         lane=lane3.astype(jnp.int32),
         prev_lane=jnp.where(valid_new, prev3, -1).astype(jnp.int32),
         s=s3,
@@ -526,6 +527,9 @@ def step_graph_traffic(
         heading=heading,
         step=state.step + 1,
     )
+    # Written once: the env's events and its freeze select would otherwise each re-fuse (and
+    # recompute) the step's tail (``envs.fusion``).
+    return materialize(new_state)
 
 
 def _lane_changes(
