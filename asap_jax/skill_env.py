@@ -100,6 +100,11 @@ class SkillEnv(Wrapper):
         """4 for paper skills, 3 for reference skills, 2 for constant controls."""
         return {"paper": 4, "reference": 3, "constant": 2}[self.skill]
 
+    @property
+    def action_layout(self) -> str:
+        """What the action components stand for (quoted by shape errors)."""
+        return _LAYOUTS[self.skill]
+
     def reset(self, key: jax.Array, params: Any) -> tuple[Any, Any]:
         """Start an episode from one PRNG key. Returns ``(obs, state)``, the scene's own state."""
         validation.check_key("SkillEnv.reset", key)
@@ -162,7 +167,7 @@ class SkillEnv(Wrapper):
         """
         owner = f"SkillEnv({self.skill!r}).step"
         validation.check_key(owner, key)
-        action = validation.check_action(owner, action, self.action_size, _LAYOUTS[self.skill])
+        action = validation.check_action(owner, action, self.action_size, self.action_layout)
         positions, theta = self.plan(state, action)
         control = ego_lib.sanitize_action(action)
 
