@@ -4,8 +4,10 @@ XLA fuses elementwise code into its consumers and, when every consumer of a valu
 duplicates the value's whole producer chain into each of them instead of writing it once. A
 step whose outputs all feed fusible consumers (the per-leaf ``jnp.where`` that freezes a finished
 episode, the events computed from the new scene) then recomputes its long tail of gathers and
-poses once per output leaf. Without ``materialize`` on its result, an auto-resetting roundabout
-rollout of 256 envs on 2 CPU cores ran 1.6× slower (615 against 386 µs per env-step).
+poses once per output leaf. Materialising the graph traffic step's result and the junction's
+new state made auto-resetting rollouts of 256 envs on 2 CPU cores 1.8× (roundabout, 2,234 →
+4,018 steps/s) and 1.36× (intersection, 4,550 → 6,206) faster
+(``python -m benchmarks.env_throughput --scenario S --num-envs 256 --steps 50``, back to back).
 ``jax.lax.optimization_barrier`` does not prevent the duplication on XLA CPU (measured: it is
 gone from the optimised HLO).
 """

@@ -37,6 +37,7 @@ from asap_jax.latent import prior as prior_lib
 from asap_jax.latent import vae
 from envs import validation
 
+SUMMARY_NAME = "latent_skills.json"  # written last: its presence marks a finished run
 VAE_WHAT = "trajectory VAE"
 PRIOR_WHAT = "SPiRL skill prior"
 
@@ -83,6 +84,11 @@ class LatentSkillsCommand:
         validation.check_int(owner, "seed", self.seed, lo=0, hi=2**31 - 1)
         for name in ("demo_episodes", "demo_max_steps", "num_trajectories"):
             validation.check_int(owner, name, getattr(self, name), lo=2)
+        for name in ("horizon", "num_steps", "batch_size", "control_hold_steps", "prior_steps"):
+            validation.check_int(owner, name, getattr(self, name), lo=1)
+        out = Path(self.out)
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"{owner}.out must be a folder; {self.out!r} is a file.")
 
 
 def _eval_every(num_steps: int) -> int:
@@ -193,7 +199,7 @@ def run(args: LatentSkillsCommand, command: str) -> dict:
             metadata={"prior_config": dataclasses.asdict(prior_config)},
         )
     summary["seconds"] = time.perf_counter() - start
-    write_json_atomic(out / "latent_skills.json", summary)
+    write_json_atomic(out / SUMMARY_NAME, summary)
     return summary
 
 
@@ -212,9 +218,16 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m experiments.latent_skills " + shlex.join(argv)
     try:
         summary = run(args, command)
-    except ValueError as err:
+    except (ValueError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(
+            f"interrupted: {args.out} is incomplete ({SUMMARY_NAME} is written last, only by "
+            "a finished run); run the command again to train from the start.",
+            file=sys.stderr,
+        )
+        return 130
     error_m = summary["heldout_reconstruction_error_m"]
     print(
         f"{args.kind}: held-out reconstruction error {error_m:.4f} m over "

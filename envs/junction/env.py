@@ -318,8 +318,8 @@ class JunctionEnv:
             check_xy=jnp.where(at_check, xy, state.check_xy),
             lane_progress_m=lane_progress,
         )
-        # Written once before the freeze select and the consumers of the new scene (measured
-        # 2× faster auto-reset rollouts on CPU; ``envs.fusion``).
+        # Written once before the freeze select and the consumers of the new scene (auto-reset
+        # rollouts 1.4-1.8x faster on CPU; ``envs.fusion``).
         return finish_transition(self, state, materialize(new_state), terms)
 
     def _at_check(self, step: jax.Array) -> jax.Array:
