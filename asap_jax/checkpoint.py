@@ -153,7 +153,7 @@ def save_checkpoint(
         The checkpoint directory (committed, unless `async_save`).
     """
     wait_for_saves()
-    ckpt_dir = Path(ckpt_dir)
+    ckpt_dir = Path(ckpt_dir).absolute()  # orbax refuses relative paths
     meta = {
         "format_version": FORMAT_VERSION,
         "kind": "train_state",
@@ -274,7 +274,9 @@ def load_checkpoint(
                 f"checkpoint {path / _META}: leaf {s['path']} is {s['dtype']}{s['shape']} "
                 f"but this run expects {e['path']} as {e['dtype']}{e['shape']}"
             )
-    return tree_io.restore(path / "state", template, part, CheckpointError, "checkpoint"), meta
+    return tree_io.restore(
+        path.absolute() / "state", template, part, CheckpointError, "checkpoint"
+    ), meta
 
 
 def restore_latest(
@@ -356,7 +358,7 @@ def save_params(
     Returns:
         The directory.
     """
-    path = Path(path)
+    path = Path(path).absolute()  # orbax refuses relative paths
     meta = {
         "format_version": FORMAT_VERSION,
         "kind": "params",
@@ -423,4 +425,4 @@ def load_params(path: str | os.PathLike, template: PyTree, *, what: str = "netwo
     check_leaves(
         specs(meta["leaves"]), specs(tree_io.describe_leaves(template)), path=path, what=what
     )
-    return tree_io.restore(path / "params", template, (), FileValidationError, what)
+    return tree_io.restore(path.absolute() / "params", template, (), FileValidationError, what)

@@ -4,7 +4,9 @@ The methods with expert priors share one set of pipeline artifacts (stages 1–4
 ``experiments.pipeline``) per skill length, in ``<out-dir>/priors/`` (``priors-T<h>/`` for other
 skill lengths). Every method writes into ``<out-dir>/<method>/`` (metrics, tensorboard,
 checkpoints and ``final.json``); ``run_method`` skips a method whose ``final.json`` exists and
-resumes an interrupted one from its checkpoints.
+resumes an interrupted one from its checkpoints. The latent skills of TaEc-RL and SPiRL are
+cached in ``<out-dir>/latent-taec/`` and ``<out-dir>/latent-spirl/``
+(``experiments.latent_skills.latent_stage``); SPiRL's come from the shared demonstrations.
 """
 
 from __future__ import annotations
@@ -25,10 +27,12 @@ from asap_jax import acting
 from asap_jax.agents.ppo import make_ppo
 from asap_jax.agents.sac import make_sac
 from asap_jax.io import to_jsonable, write_json_atomic
+from asap_jax.latent import LatentSkillEnv
 from asap_jax.skill_env import SkillEnv
 from asap_jax.training import Programs, TrainConfig, compile_run, run
 from asap_jax.training.runner import EVAL_KEY_SALT
 from experiments import report
+from experiments.latent_skills import LatentSkills, latent_stage
 from experiments.pipeline import build_context
 from experiments.stages import (
     Context,
@@ -67,14 +71,12 @@ def priors_dirname(b: Budget, horizon: int) -> str:
     return "priors" if horizon == b.base_horizon else f"priors-T{horizon}"
 
 
-def build_priors(
-    b: Budget, out_dir: Path, horizon: int, *, progress: bool, log: Callable[[str], None]
-) -> Priors:
-    """Stages 1–4 of the pipeline (cached on disk) for skill length ``horizon``."""
-    cfg = b.pipeline.replace(horizon=horizon)
-    ctx = build_context(
-        cfg, out_dir / priors_dirname(b, horizon), resume=True, progress=progress, log=log
-    )
+def latent_dirname(kind: str) -> str:
+    return f"latent-{kind}"
+
+
+def build_priors(ctx: Context) -> Priors:
+    """Stages 1–4 of the pipeline (cached on disk) in the context of one skill length."""
     demos = stage_demos(ctx)
     data = stage_recovery(ctx, demos)
     actor = stage_actor(ctx, demos, data)
@@ -110,6 +112,7 @@ class Setting:
         agent: the learner (PPO or SAC); for BC, the skill SAC whose actor is pretrained.
         act: ``(params, obs, key, deterministic) -> actions`` used for evaluation.
         priors: the pipeline artifacts at this horizon, for methods that use them.
+        latent: the latent skills of a latent-skill method.
     """
 
     horizon: int
@@ -118,6 +121,7 @@ class Setting:
     agent: Any
     act: Callable
     priors: Priors | None
+    latent: LatentSkills | None = None
 
 
 class Arena:
@@ -148,18 +152,41 @@ class Arena:
             self._cache[key] = build()
         return self._cache[key]
 
-    def priors(self, horizon: int) -> Priors:
-        """The pipeline artifacts at ``horizon`` (built or loaded on first use)."""
+    def context(self, horizon: int) -> Context:
+        """The pipeline context of the shared artifacts at ``horizon`` (opened once)."""
 
         def build():
-            self.log(
-                f"priors for T={horizon} in {self.out_dir / priors_dirname(self.budget, horizon)}"
-            )
-            return build_priors(
-                self.budget, self.out_dir, horizon, progress=self.progress, log=self.log
+            run_dir = self.out_dir / priors_dirname(self.budget, horizon)
+            self.log(f"priors for T={horizon} in {run_dir}")
+            cfg = self.budget.pipeline.replace(horizon=horizon)
+            return build_context(cfg, run_dir, resume=True, progress=self.progress, log=self.log)
+
+        return self._get(("context", horizon), build)
+
+    def priors(self, horizon: int) -> Priors:
+        """The pipeline artifacts at ``horizon`` (built or loaded on first use)."""
+        return self._get(("priors", horizon), lambda: build_priors(self.context(horizon)))
+
+    def latent(self, kind: str) -> LatentSkills:
+        """TaEc-RL's (``"taec"``) or SPiRL's (``"spirl"``) latent skills, trained or loaded
+        on first use; SPiRL's from the demonstrations of the shared priors at T."""
+        b = self.budget
+        sac = b.pipeline.sac
+
+        def build():
+            return latent_stage(
+                self.out_dir / latent_dirname(kind),
+                kind,
+                b.latent,
+                self.env,
+                self.env_params,
+                jax.random.PRNGKey(b.pipeline.seed + 20 + ("taec", "spirl").index(kind)),
+                demos=lambda: stage_demos(self.context(b.base_horizon)),
+                prior_network=(sac.architecture, tuple(sac.hidden_sizes)),
+                log=self.log,
             )
 
-        return self._get(("priors", horizon), build)
+        return self._get(("latent", kind), build)
 
     def setting(self, method: Method) -> Setting:
         """Environment, agent and evaluation policy of ``method``."""
@@ -175,6 +202,24 @@ class Arena:
                     ("kl", horizon), lambda: make_sac(kl, *obs, p.ctx.skill_env.action_size)
                 )
             return Setting(horizon, p.train_env, p.ctx.env_params, agent, p.ctx.sac.act, p)
+        if method.action == "latent":
+            skills = self.latent(method.latent)
+            train_env = self._get(
+                ("latent_env", method.latent),
+                lambda: envs.AutoResetWrapper(LatentSkillEnv(env, skills.vae)),
+            )
+            sac_config = b.pipeline.sac
+            if method.init == "skill_prior":
+                # SPiRL: log π becomes the log-ratio to p(z|s), and the α loss
+                # −log α (KL − δ) holds the divergence near δ (SAC's with H_target = −δ).
+                sac_config = dataclasses.replace(
+                    sac_config, prior_kl=True, target_entropy=-b.spirl_target_divergence
+                )
+            agent = self._get(
+                ("latent_sac", method.latent),
+                lambda: make_sac(sac_config, *obs, train_env.action_size),
+            )
+            return Setting(horizon, train_env, self.env_params, agent, agent.act, None, skills)
         if method.action == "constant":
             train_env = self._get(
                 ("constant", horizon),
@@ -282,6 +327,9 @@ def run_method(b: Budget, method: Method, arena: Arena) -> dict[str, Any] | None
                 key, actor_params=p.actor, prior_actor_params=p.actor
             ),
             "double": lambda: double_init(p.ctx, p.actor, p.critic, p.target),
+            "skill_prior": lambda: agent.init_from(
+                key, actor_params=setting.latent.prior, prior_actor_params=setting.latent.prior
+            ),
         }[method.init]()
         state, history = run(
             train,

@@ -58,12 +58,28 @@ def paper_claims(suite: str, results: dict, ranking: report.Ranking) -> list[dic
     at = ranking.first_round.eliminated_at
     if suite == "main":
         claim("ASAP-RL ranks first", ranking.rank_of("asap_rl") == 1, rank_text("asap_rl"))
-        for base in ("ppo", "sac"):
+        for base in ("ppo", "sac", "spirl"):
             claim(
                 f"{results[base]['label']} is clearly below ASAP-RL in reward (stage 1)",
                 _beats(results, "asap_rl", base),
                 _gap(results, "asap_rl", base, "return"),
             )
+        baselines = ("ppo", "sac", "constant_sac", "spirl")
+        claim(
+            "TaEc-RL is the strongest baseline (ranks at or above PPO, SAC, Constant-SAC, SPiRL)",
+            all(ranking.rank_of("taec_rl") <= ranking.rank_of(m) for m in baselines),
+            ", ".join(rank_text(m) for m in ("taec_rl", *baselines)),
+        )
+        claim(
+            "TaEc-RL passes fewer cars than ASAP-RL",
+            _beats(results, "asap_rl", "taec_rl", "passed_cars"),
+            _gap(results, "asap_rl", "taec_rl", "passed_cars"),
+        )
+        claim(
+            "SPiRL is clearly below TaEc-RL in reward",
+            _beats(results, "taec_rl", "spirl"),
+            _gap(results, "taec_rl", "spirl", "return"),
+        )
         claim(
             "Constant-SAC is close to ASAP-RL in reward but loses at stage 2 or 3",
             not _beats(results, "asap_rl", "constant_sac")

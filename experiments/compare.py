@@ -29,8 +29,15 @@ from asap_jax.files import FileValidationError
 from asap_jax.io import machine_info, write_json_atomic
 from asap_jax.training import FAST_COMPILE
 from experiments import report
-from experiments.arena import Arena, priors_dirname, read_json_if_exists, run_method
+from experiments.arena import (
+    Arena,
+    latent_dirname,
+    priors_dirname,
+    read_json_if_exists,
+    run_method,
+)
 from experiments.claims import paper_claims
+from experiments.latent_skills import SUMMARY_NAME
 from experiments.pipeline import RunDirError, open_run_dir
 from experiments.stages import StageInterrupted
 from experiments.suites import (
@@ -110,6 +117,10 @@ def run_suite(
         timings = read_json_if_exists(out_dir / priors_dirname(b, h) / "timings.json")
         if timings:
             shared[priors_dirname(b, h)] = timings
+    for kind in sorted({m.latent for m in chosen if m.latent is not None}):
+        summary = read_json_if_exists(out_dir / latent_dirname(kind) / SUMMARY_NAME)
+        if summary:
+            shared[latent_dirname(kind)] = {"latent_skills": summary["seconds"]}
     ranking = report.rank({m: r["final_per_seed"] for m, r in results.items()})
     report.plot_suite(
         {m: r["records"] for m, r in results.items()},
@@ -172,7 +183,7 @@ class CompareCommand:
     """Run one suite of the paper's experiments and write its curves, results and report.
 
     Attributes:
-        suite: main: PPO, SAC, Constant-SAC, ASAP-RL; skill_length: ASAP-RL with
+        suite: main: PPO, SAC, Constant-SAC, TaEc-RL, SPiRL, ASAP-RL; skill_length: ASAP-RL with
             T = 1, 5, 10, 20; priors: No Prior, BC only, Initiate Actor, KL + Initiate Actor,
             ASAP-RL.
         budget: smoke: about 2 min per suite (tests); cpu: about 20 min per suite on 2 CPU

@@ -3,7 +3,8 @@
 Suites (all on the same highway, observation and simulation-step budget, 3 seeds per method
 trained together in one ``vmap``):
 
-    main          PPO, SAC (control space), Constant-SAC (one control held T steps), ASAP-RL
+    main          PPO, SAC (control space), Constant-SAC (one control held T steps), TaEc-RL and
+                  SPiRL (SAC over a VAE's latent skills), ASAP-RL
     skill_length  ASAP-RL with T = 1, 5, 10, 20 (each with its own demonstrations and priors)
     priors        No Prior, BC only, Initiate Actor, KL + Initiate Actor, Initiate Actor + Critic
 
@@ -11,6 +12,8 @@ Budgets are equal in *simulation* steps: a skill decision is T steps, a control 
 so a method deciding every h steps takes T0/h times as many decisions as the T0-step skill
 learner of the preset. The gradient updates per seed are kept equal too (a control-space
 iteration collects T0/h decisions per env before its updates); see ``scaled_train_config``.
+The latent skills of TaEc-RL cost no simulator frames (bicycle rollouts of the ego alone);
+SPiRL's are learned from the same expert demonstrations as ASAP-RL's priors.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import Literal
 from asap_jax.agents.ppo import PPOConfig
 from asap_jax.training import TrainConfig
 from envs import validation
+from experiments.latent_skills import LatentSkillsConfig
 from experiments.presets import PipelineConfig, preset
 
 BudgetName = Literal["smoke", "cpu", "paper"]
@@ -38,22 +42,40 @@ class Method:
         label: legend label (the paper's name).
         algo: ``"ppo"``, ``"sac"`` or ``"none"`` (BC: the pretrained actor, no RL).
         action: ``"control"`` (one [steer, accel] per 0.1 s step), ``"constant"`` (one control
-            held for ``horizon`` steps) or ``"skill"`` (paper motion skills).
+            held for ``horizon`` steps), ``"skill"`` (paper motion skills) or ``"latent"`` (a
+            trajectory VAE's decoded latent, ``asap_jax.latent.LatentSkillEnv``).
         horizon: simulation steps per decision; None means the budget's T (the preset's).
         init: ``"scratch"``, ``"actor"`` (pretrained actor, fresh critic), ``"actor_kl"``
             (pretrained actor and the same actor as frozen KL prior), ``"double"`` (actor and
-            critic pretrained: ASAP-RL) or ``"bc"``.
+            critic pretrained: ASAP-RL), ``"bc"``, or ``"skill_prior"`` (SPiRL: the actor
+            starts as the learned skill prior p(z|s), which is also the frozen KL prior, with
+            α tuned toward ``Budget.spirl_target_divergence``).
+        latent: the latent skills of an ``"latent"`` action: ``"taec"`` or ``"spirl"``.
     """
 
     name: str
     label: str
     algo: Literal["ppo", "sac", "none"]
-    action: Literal["control", "constant", "skill"]
+    action: Literal["control", "constant", "skill", "latent"]
     horizon: int | None
-    init: Literal["scratch", "actor", "actor_kl", "double", "bc"]
+    init: Literal["scratch", "actor", "actor_kl", "double", "bc", "skill_prior"]
+    latent: Literal["taec", "spirl"] | None = None
+
+    def __post_init__(self):
+        if (self.action == "latent") != (self.latent is not None):
+            raise ValueError(
+                f"Method {self.name!r}: latent skills ({self.latent!r}) go with action "
+                f"'latent' and only with it (action {self.action!r})."
+            )
+        if (self.init == "skill_prior") != (self.latent == "spirl"):
+            raise ValueError(
+                f"Method {self.name!r}: init 'skill_prior' is SPiRL's (latent 'spirl') and "
+                f"needs its skill prior; got init {self.init!r} with latent {self.latent!r}."
+            )
 
     @property
     def uses_priors(self) -> bool:
+        """Whether the method reads the shared expert artifacts (demonstrations at least)."""
         return self.init != "scratch"
 
 
@@ -63,6 +85,8 @@ METHODS: dict[str, Method] = {
         Method("ppo", "PPO", "ppo", "control", 1, "scratch"),
         Method("sac", "SAC", "sac", "control", 1, "scratch"),
         Method("constant_sac", "Constant-SAC", "sac", "constant", None, "scratch"),
+        Method("taec_rl", "TaEc-RL", "sac", "latent", None, "scratch", latent="taec"),
+        Method("spirl", "SPiRL", "sac", "latent", None, "skill_prior", latent="spirl"),
         Method("asap_rl", "ASAP-RL (Initiate Actor + Critic)", "sac", "skill", None, "double"),
         Method("no_prior", "No Prior", "sac", "skill", None, "scratch"),
         Method("bc", "BC only", "none", "skill", None, "bc"),
@@ -76,7 +100,7 @@ METHODS: dict[str, Method] = {
 }
 
 SUITES: dict[str, tuple[str, ...]] = {
-    "main": ("ppo", "sac", "constant_sac", "asap_rl"),
+    "main": ("ppo", "sac", "constant_sac", "taec_rl", "spirl", "asap_rl"),
     "skill_length": ("asap_rl_t1", "asap_rl_t5", "asap_rl_t10", "asap_rl_t20"),
     "priors": ("no_prior", "bc", "init_actor", "kl_init_actor", "asap_rl"),
 }
@@ -108,18 +132,33 @@ class Budget:
         ppo: PPO settings (the SAC network; ``minibatch_size`` is fitted to the rollout).
         ppo_min_rollout: PPO gathers at least this many decisions per update when the chunk
             allows it (the release gathers 1000).
+        latent: how TaEc-RL's and SPiRL's latent skills are trained (their ``horizon`` is the
+            pipeline's T).
+        spirl_target_divergence: δ in nats: SPiRL tunes α so that KL(π(z|s) ‖ p(z|s)) stays
+            near δ (Pertsch et al. use 5), the way SAC tunes it toward a target entropy.
     """
 
     name: BudgetName
     pipeline: PipelineConfig
     ppo: PPOConfig
     ppo_min_rollout: int = 256
+    latent: LatentSkillsConfig = LatentSkillsConfig()
+    spirl_target_divergence: float = 5.0
 
     def __post_init__(self):
         validation.check_choice("Budget", "name", self.name, BUDGETS)
         validation.check_type("Budget", "pipeline", self.pipeline, PipelineConfig)
         validation.check_type("Budget", "ppo", self.ppo, PPOConfig)
         validation.check_int("Budget", "ppo_min_rollout", self.ppo_min_rollout, lo=1)
+        validation.check_type("Budget", "latent", self.latent, LatentSkillsConfig)
+        if self.latent.horizon != self.pipeline.horizon:
+            raise ValueError(
+                f"Budget.latent.horizon ({self.latent.horizon}) must be the pipeline's T "
+                f"({self.pipeline.horizon}): latent skills replace T-step motion skills."
+            )
+        validation.check_number(
+            "Budget", "spirl_target_divergence", self.spirl_target_divergence, lo=0.0, unit="nats"
+        )
 
     @property
     def base_horizon(self) -> int:
@@ -140,15 +179,21 @@ def budget(name: str) -> Budget:
     stage (8 chunks of 40k simulation steps per seed), evaluation every chunk, 64 expert
     episodes and 1000 critic pretraining updates, so a suite fits ~20 minutes on 2 CPU cores.
     ``paper``: the paper preset unchanged (BEV, paper networks, 50 chunks), for a GPU.
+    The latent skills take ``LatentSkillsConfig``'s defaults (3000 VAE and 2000 prior updates),
+    20 of each under ``smoke``.
     """
     if name not in BUDGETS:
         raise ValueError(f"unknown budget {name!r}; choose one of {BUDGETS}.")
     base = preset(name)
+    latent = LatentSkillsConfig(horizon=base.horizon)
     if name == "smoke":
         pipeline = base.replace(
             num_seeds=3,
             train=dataclasses.replace(base.train, num_chunks=2, checkpoint_every_chunks=1),
             eval_episodes=4,
+        )
+        latent = LatentSkillsConfig(
+            horizon=base.horizon, num_steps=20, batch_size=32, num_trajectories=256, prior_steps=20
         )
     elif name == "cpu":
         pipeline = base.replace(
@@ -166,8 +211,10 @@ def budget(name: str) -> Budget:
         )
     else:
         pipeline = base.replace(num_seeds=3)
+        # One 200 × 200 × 5 BEV is 200 kB: the prior sees 8192 of the ~50k windows (1.6 GB).
+        latent = LatentSkillsConfig(horizon=base.horizon, prior_max_pairs=8192)
     ppo = PPOConfig(architecture=pipeline.sac.architecture, hidden_sizes=pipeline.sac.hidden_sizes)
-    return Budget(name=name, pipeline=pipeline, ppo=ppo)
+    return Budget(name=name, pipeline=pipeline, ppo=ppo, latent=latent)
 
 
 def method_horizon(b: Budget, method: Method) -> int:
@@ -279,5 +326,9 @@ def describe_budget(b: Budget) -> str:
         f"{b.pipeline.critic_pretrain_updates} critic pretraining updates. Environment "
         f"overrides {b.pipeline.env_overrides()} (observation "
         f"{b.pipeline.env.observation}), SAC {b.pipeline.sac.architecture} "
-        f"{list(b.pipeline.sac.hidden_sizes)}."
+        f"{list(b.pipeline.sac.hidden_sizes)}. Latent skills: a {b.base_horizon}-step "
+        f"trajectory VAE ({b.latent.num_steps} updates) on {b.latent.num_trajectories:,} "
+        "task-agnostic bicycle roll-outs for TaEc-RL (no simulator frames) and on the expert "
+        f"demonstrations' windows for SPiRL, whose skill prior takes {b.latent.prior_steps} "
+        f"updates and whose α holds KL(π ‖ prior) near {b.spirl_target_divergence:g} nats."
     )

@@ -71,6 +71,19 @@ def test_save_then_load_round_trips_every_leaf_and_typed_prng_keys(tmp_path):
     chex.assert_trees_all_equal(_key_data(host), _key_data(state))
 
 
+def test_relative_paths_save_and_load(tmp_path, monkeypatch):
+    """Run folders are often relative (``runs/...``); orbax itself takes only absolute ones."""
+    monkeypatch.chdir(tmp_path)
+    state = {"w": jnp.arange(3.0)}
+    path = ckpt.save_checkpoint("runs/a/checkpoints", 1, state, {})
+    assert path == tmp_path / "runs/a/checkpoints/chunk_00000001"
+    loaded, _ = ckpt.load_checkpoint("runs/a/checkpoints/chunk_00000001", state)
+    np.testing.assert_array_equal(loaded["w"], state["w"])
+    ckpt.save_params("runs/a/actor_params", state, what="actor network")
+    loaded = ckpt.load_params("runs/a/actor_params", state, what="actor network")
+    np.testing.assert_array_equal(loaded["w"], state["w"])
+
+
 def test_loading_writes_nothing(tmp_path):
     state = _small_state()
     for step in (1, 2):

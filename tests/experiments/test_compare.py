@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from experiments import compare, report, suites
+from experiments.arena import Arena
+from experiments.claims import paper_claims
 from experiments.pipeline import RunDirError
 from experiments.presets import preset
 
@@ -112,6 +114,46 @@ def test_every_method_gets_the_same_simulation_steps_and_updates_per_chunk(name)
     assert rollout % ppo_cfg.minibatch_size == 0
 
 
+def test_methods_and_budgets_refuse_inconsistent_latent_settings():
+    with pytest.raises(ValueError, match=r"latent skills .* go with action 'latent'"):
+        suites.Method("x", "X", "sac", "skill", None, "scratch", latent="taec")
+    with pytest.raises(ValueError, match="init 'skill_prior' is SPiRL's"):
+        suites.Method("x", "X", "sac", "latent", None, "skill_prior", latent="taec")
+    b = suites.budget("smoke")
+    with pytest.raises(ValueError, match=r"Budget\.latent\.horizon \(5\) must be the pipeline's T"):
+        dataclasses.replace(b, latent=dataclasses.replace(b.latent, horizon=5))
+    with pytest.raises(ValueError, match=r"Budget\.spirl_target_divergence"):
+        dataclasses.replace(b, spirl_target_divergence=float("nan"))
+
+
+def test_main_suite_claims_about_the_latent_skill_baselines():
+    """The paper's Fig. 5 ordering (ASAP-RL > TaEc-RL > SPiRL) makes every latent-skill claim
+    hold; swapping TaEc-RL and SPiRL breaks them."""
+    rows = {
+        "asap_rl": ((20.0, 0.2), (0.6, 0.02), (0.9, 0.01), (0.05, 0.01), (3.0, 0.1)),
+        "taec_rl": ((19.5, 0.2), (0.6, 0.02), (0.9, 0.01), (0.05, 0.01), (1.0, 0.1)),
+        "constant_sac": ((18.0, 0.2), (0.3, 0.02), (0.7, 0.01), (0.05, 0.01), (0.5, 0.1)),
+        "spirl": ((8.0, 0.5), (0.1, 0.02), (0.4, 0.01), (0.5, 0.01), (0.2, 0.1)),
+        "sac": ((6.0, 0.5), (0.1, 0.02), (0.3, 0.01), (0.5, 0.01), (0.2, 0.1)),
+        "ppo": ((5.0, 0.5), (0.1, 0.02), (0.3, 0.01), (0.5, 0.01), (0.2, 0.1)),
+    }
+
+    def claims(table):
+        results = {
+            m: {"label": suites.METHODS[m].label, "final_per_seed": fake_metrics(*v)}
+            for m, v in table.items()
+        }
+        ranking = report.rank({m: r["final_per_seed"] for m, r in results.items()})
+        return {c["claim"]: c["holds"] for c in paper_claims("main", results, ranking)}
+
+    held = claims(rows)
+    latent = {k: v for k, v in held.items() if "TaEc-RL" in k or "SPiRL" in k}
+    assert len(latent) == 4 and all(latent.values()), latent
+    swapped = claims(rows | {"taec_rl": rows["spirl"], "spirl": rows["taec_rl"]})
+    assert not swapped["SPiRL is clearly below TaEc-RL in reward"]
+    assert not next(v for k, v in swapped.items() if k.startswith("TaEc-RL is the strongest"))
+
+
 def test_scaled_train_config_refuses_horizons_that_do_not_divide():
     base = suites.budget("smoke").pipeline.train
     with pytest.raises(ValueError, match="divide one another"):
@@ -165,6 +207,32 @@ def test_every_method_trains_and_is_evaluated_on_equal_simulation_steps(every_me
         if name != "bc":
             assert v["updates_per_seed"] > 0, name
             assert any((out_dir / name / "checkpoints").iterdir()), name
+
+
+def test_latent_skill_baselines_train_over_their_cached_skills(every_method):
+    out_dir, payload, _ = every_method
+    taec, spirl = out_dir / "latent-taec", out_dir / "latent-spirl"
+    assert (taec / "vae_params").is_dir() and not (taec / "prior_params").exists()
+    assert (spirl / "vae_params").is_dir() and (spirl / "prior_params").is_dir()
+    summary = json.loads((spirl / "latent_skills.json").read_text())
+    # SPiRL's skills come from the expert demonstrations ASAP-RL's priors use.
+    assert summary["data"] == summary["data"] | {"source": "demonstrations", "episodes": 4}
+    assert json.loads((taec / "latent_skills.json").read_text())["data"]["source"] == (
+        "task_agnostic"
+    )
+    for name in ("latent-taec", "latent-spirl"):
+        assert payload["shared_wall_clock_s"][name]["latent_skills"] > 0.0
+    for name in ("taec_rl", "spirl"):
+        assert payload["methods"][name]["horizon"] == 10
+    lines = []
+    arena = Arena(tiny_budget(), out_dir, progress=False, log=lines.append)
+    spirl_setting = arena.setting(suites.METHODS["spirl"])
+    taec_setting = arena.setting(suites.METHODS["taec_rl"])
+    assert sum("cached" in line for line in lines) == 2
+    assert spirl_setting.agent.config.prior_kl
+    assert spirl_setting.agent.config.target_entropy == -arena.budget.spirl_target_divergence
+    assert not taec_setting.agent.config.prior_kl
+    assert taec_setting.train_env.action_size == spirl_setting.agent.action_size == 5
 
 
 def test_priors_are_built_once_and_shared(every_method):

@@ -124,3 +124,20 @@ def test_prior_config_names_the_bad_field():
         prior_lib.PriorConfig(architecture="transformer")
     with pytest.raises(ValueError, match=r"PriorConfig\.num_steps"):
         prior_lib.PriorConfig(num_steps=150, eval_every=100)
+
+
+def test_target_divergence_raises_alpha_above_it_and_lowers_it_below():
+    """SPiRL's α loss: with H_target = −δ the loss −log α (KL − δ) raises α while the sampled
+    divergence is above δ and lowers it below, holding KL(π ‖ p) near δ."""
+    delta = 5.0
+    losses = make_losses(
+        networks.Actor(Z, "mlp", (8,)),
+        networks.TwinCritic("mlp", (8,)),
+        gamma=0.99,
+        target_entropy=-delta,
+        prior_kl=True,
+    )
+    grad = jax.grad(losses.alpha_loss)
+    for kl, sign in ((8.0, -1.0), (2.0, 1.0)):
+        g = float(grad(jnp.zeros(()), jnp.full((16,), kl)))
+        assert np.sign(g) == sign and abs(g) == pytest.approx(abs(kl - delta))
