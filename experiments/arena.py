@@ -141,9 +141,11 @@ class Arena:
         progress: bool,
         log: Callable[[str], None],
         compiler_options: dict[str, Any] | None = None,
+        devices: int | None = None,
     ) -> None:
         self.budget, self.out_dir, self.progress, self.log = b, out_dir, progress, log
         self.compiler_options = compiler_options
+        self.devices = devices
         self.env, self.env_params = b.pipeline.make_env()
         self._cache: dict[Any, Any] = {}
 
@@ -159,7 +161,14 @@ class Arena:
             run_dir = self.out_dir / priors_dirname(self.budget, horizon)
             self.log(f"priors for T={horizon} in {run_dir}")
             cfg = self.budget.pipeline.replace(horizon=horizon)
-            return build_context(cfg, run_dir, resume=True, progress=self.progress, log=self.log)
+            return build_context(
+                cfg,
+                run_dir,
+                resume=True,
+                progress=self.progress,
+                log=self.log,
+                devices=self.devices,
+            )
 
         return self._get(("context", horizon), build)
 
@@ -245,6 +254,7 @@ class Arena:
                 setting.agent,
                 num_seeds=num_seeds,
                 compiler_options=self.compiler_options,
+                devices=self.devices,
             ),
         )
 

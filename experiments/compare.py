@@ -28,6 +28,7 @@ import tyro
 from asap_jax.files import FileValidationError
 from asap_jax.io import machine_info, write_json_atomic
 from asap_jax.training import FAST_COMPILE
+from asap_jax.training.sharding import resolve_devices
 from experiments import report
 from experiments.arena import (
     Arena,
@@ -66,6 +67,7 @@ def run_suite(
     commands: Sequence[str] = (),
     analysis: str | None = None,
     compiler_options: dict[str, Any] | None = None,
+    devices: int | None = None,
 ) -> dict[str, Any] | None:
     """Run every method of ``suite`` (or ``methods``) and write plots, results and report.
 
@@ -81,6 +83,8 @@ def run_suite(
         analysis: markdown for the report's "Analysis" section.
         compiler_options: XLA options of the RL stages and evaluators (the smoke budget uses
             ``FAST_COMPILE``: its runs are compile-bound).
+        devices: devices every training run spreads its seeds and environments over (None:
+            as many local devices as split them evenly).
 
     Returns:
         The ``results.json`` payload, or None if a method was interrupted.
@@ -97,7 +101,9 @@ def run_suite(
     )
     opened.commit(log)
     suite_start = time.perf_counter()
-    arena = Arena(b, out_dir, progress=progress, log=log, compiler_options=compiler_options)
+    arena = Arena(
+        b, out_dir, progress=progress, log=log, compiler_options=compiler_options, devices=devices
+    )
     results = {}
     # The load average shows whether other jobs shared the cores (wall clocks then overstate
     # the budget's cost); sampled after each method this session trains.
@@ -195,6 +201,8 @@ class CompareCommand:
             interrupted ones resume from their checkpoints, the report is rewritten.
         analysis: markdown file whose text becomes the report's 'Analysis' section.
         progress: progress bars.
+        devices: devices each training run spreads its seeds and environments over (default:
+            as many local devices as split them evenly).
     """
 
     suite: SuiteName
@@ -205,6 +213,9 @@ class CompareCommand:
     resume: bool = False
     analysis: Annotated[str | None, tyro.conf.arg(help_behavior_hint="(default: none)")] = None
     progress: bool = True
+    devices: Annotated[
+        int | None, tyro.conf.arg(help_behavior_hint="(default: all that split evenly)")
+    ] = None
 
 
 def parse_args(argv: Sequence[str] | None = None) -> CompareCommand:
@@ -235,6 +246,12 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     command = "python -m experiments.compare " + shlex.join(sys.argv[1:] if argv is None else argv)
     b = budget(args.budget)
+    if args.devices is not None:
+        try:
+            resolve_devices(args.devices)
+        except ValueError as err:
+            print(f"error: --devices: {err}", file=sys.stderr)
+            return 2
     print(
         f"asap-jax compare: suite {args.suite}, budget {args.budget} on "
         f"{jax.default_backend()}, out dir {out_dir}"
@@ -249,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             commands=[command],
             analysis=analysis,
             compiler_options=FAST_COMPILE if args.budget == "smoke" else None,
+            devices=args.devices,
         )
     except (RunDirError, FileValidationError, MemoryError) as err:
         print(f"error: {err}", file=sys.stderr)

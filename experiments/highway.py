@@ -61,6 +61,9 @@ class HighwayCommand:
         progress: progress bars.
         num_envs: parallel environments of both SAC stages that collect experience (sets
             --critic-train.num-envs and --train.num-envs).
+        devices: devices the training stages spread seeds and environments over (default:
+            as many local devices as split them evenly); not part of the run's settings, so a
+            run resumes on another count.
         config: every setting of the pipeline.
     """
 
@@ -71,6 +74,9 @@ class HighwayCommand:
     progress: bool = True
     num_envs: Annotated[
         int | None, tyro.conf.arg(help_behavior_hint="(default: each stage's own)")
+    ] = None
+    devices: Annotated[
+        int | None, tyro.conf.arg(help_behavior_hint="(default: all that split evenly)")
     ] = None
     config: Annotated[PipelineConfig, tyro.conf.arg(name="")] = dataclasses.field(
         default_factory=PipelineConfig
@@ -237,7 +243,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # Every start-up check (run dir, settings, memory) comes before config.json is written,
         # so a refused command leaves nothing that blocks the corrected one.
-        ctx = build_context(cfg, run_dir, resume=command.resume, progress=command.progress)
+        ctx = build_context(
+            cfg,
+            run_dir,
+            resume=command.resume,
+            progress=command.progress,
+            devices=command.devices,
+        )
     except (RunDirError, ValueError, MemoryError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -40,6 +40,7 @@ from asap_jax.agents.sac import make_sac
 from asap_jax.files import READ_ERRORS, FileValidationError, canonical, config_diff, read_json
 from asap_jax.io import to_jsonable, write_json_atomic
 from asap_jax.skill_env import SkillEnv
+from asap_jax.training.sharding import resolve_devices
 from experiments import memory
 from experiments.artifacts import stage_finished
 from experiments.presets import PipelineConfig
@@ -199,6 +200,7 @@ def build_context(
     log: Callable[[str], None] = print,
     check_memory: bool = True,
     available_memory: int | None = None,
+    devices: int | None = None,
 ) -> Context:
     """Create (or reopen with ``resume``) the run directory and build env and agent.
 
@@ -215,12 +217,16 @@ def build_context(
         log: where messages go.
         check_memory: refuse a run whose stages do not fit in memory.
         available_memory: free bytes to check against (default: measured).
+        devices: devices the training stages spread over (None: as many of ``jax.devices()``
+            as each stage's seeds and envs split over evenly).
 
     Raises:
         RunDirError: ``run_dir`` holds another run (with the differences and what to delete).
         ValueError: invalid environment, skill or agent settings.
         MemoryError: some stage does not fit (every stage's need is listed).
     """
+    if devices is not None:
+        resolve_devices(devices)  # a count this machine cannot give is refused up front
     opened = open_run_dir(run_dir, config, resume=resume)
     run_dir = opened.path
     env, env_params = config.make_env()
@@ -249,7 +255,9 @@ def build_context(
             timings = read_json(timing_path, dict)
         except FileValidationError as err:
             log(f"warning: {err} (wall clocks start again from 0)")
-    return Context(config, run_dir, env, env_params, skill_env, sac, progress, log, timings)
+    return Context(
+        config, run_dir, env, env_params, skill_env, sac, progress, log, timings, devices=devices
+    )
 
 
 def interruption_message(ctx: Context | None, err: KeyboardInterrupt) -> str:

@@ -104,6 +104,9 @@ class Context:
     timings: dict[str, float]
     stage: str = "start-up"  # the stage running now (for the interrupt message)
     stage_dir: Path | None = None  # its training folder, if it has checkpoints
+    # Devices the training stages spread their state over (None: as many as split evenly);
+    # not part of the run's configuration, so a run resumes on any device count.
+    devices: int | None = None
 
     @functools.cached_property
     def train_env(self) -> Any:
@@ -188,6 +191,7 @@ def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
             run_dir=expert_dir,
             resume=True,
             progress=ctx.progress,
+            devices=ctx.devices,
         )
         if history.interrupted:
             raise StageInterrupted("RL expert training", expert_dir / "checkpoints")
@@ -385,6 +389,7 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
             resume=True,
             init_state=init,
             progress=ctx.progress,
+            devices=ctx.devices,
         )
 
     state, history = timed(ctx, "critic_pretrain", train)
@@ -453,6 +458,7 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
             resume=True,
             init_state=init_state,
             progress=ctx.progress,
+            devices=ctx.devices,
         )
 
     state, history = timed(ctx, name, train)

@@ -5,6 +5,11 @@ checkpoints, SIGINT/SIGTERM handling and exact resume.
 them as `Programs`; `run` takes them (or builds them) and drives the chunks. A caller that runs
 the same combination again (a resumed run, several seeds or stages of one experiment) keeps its
 `Programs` and pays the compile time once.
+
+``devices`` spreads the state over a device mesh (`asap_jax.training.sharding`: seeds first,
+then each seed's environments); the results are those of one device. Under `jax.distributed`
+the mesh spans every process's devices, every process runs the same loop, metrics are gathered
+to each process and files are written by process 0.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from asap_jax.io import to_jsonable
 from asap_jax.metrics_log import MetricsLogger, ProgressBar
 from asap_jax.training.history import History, check_chunk_metrics, to_host
 from asap_jax.training.loop import Agent, make_train
+from asap_jax.training.sharding import Placement, make_placement
 from asap_jax.training.state import CompactReplay, TrainConfig, Trainer, TrainState
 from asap_jax.types import Environment, EnvParams, PyTree
 
@@ -99,6 +105,7 @@ class Programs(NamedTuple):
         multi: programs of a multi-seed run (leading seed axis).
         num_seeds: seeds vmapped together.
         compiled: ahead-of-time compiled chunks, by state signature (filled by `run`).
+        placement: the device mesh the state is sharded over (one device: unsharded).
     """
 
     trainer: Trainer
@@ -109,6 +116,7 @@ class Programs(NamedTuple):
     multi: bool
     num_seeds: int
     compiled: dict
+    placement: Placement
 
 
 def compile_run(
@@ -122,6 +130,7 @@ def compile_run(
     eval_env: Environment | None = None,
     eval_env_params: EnvParams | None = None,
     compiler_options: dict[str, Any] | None = None,
+    devices: int | Sequence[jax.Device] | None = 1,
 ) -> Programs:
     """The jitted programs of a run; pass them to `run` (any number of times).
 
@@ -137,10 +146,16 @@ def compile_run(
         compiler_options: XLA options for every jitted function, e.g.
             ``{"xla_backend_optimization_level": 0}`` trades run speed for a ~2× faster CPU
             compile (smoke runs, tests).
+        devices: how many devices to spread the state over (or the devices; None: as many of
+            ``jax.devices()`` as the run's seeds and envs split over), see
+            `asap_jax.training.sharding.make_placement`.
 
     Returns:
         `Programs`. Nothing is compiled yet: jit compiles on first use and `run` compiles the
         chunk ahead of time (so its compile time is reported apart).
+
+    Raises:
+        ValueError: a device count the run cannot be split over (the message says which work).
     """
     multi = num_seeds is not None
     num_seeds = 1 if num_seeds is None else int(num_seeds)
@@ -162,16 +177,50 @@ def compile_run(
 
     jit = functools.partial(jax.jit, compiler_options=compiler_options)
     seeded = jax.vmap if multi else (lambda f, **_: f)
+    placement = make_placement(
+        devices, num_seeds=num_seeds, num_envs=train_config.num_envs, multi=multi
+    )
+    init_fn = seeded(trainer.init, in_axes=(0, None))
+    chunk_fn = seeded(trainer.chunk)
+    if placement.num_devices == 1:
+        init, chunk = jit(init_fn), jit(chunk_fn, donate_argnums=0)
+    else:
+        init = _placed_init(init_fn, placement, jit)
+
+        def placed_chunk(state):
+            state, metrics = chunk_fn(state)
+            return jax.lax.with_sharding_constraint(state, placement.shardings(state)), metrics
+
+        chunk = jit(placed_chunk, donate_argnums=0)
     return Programs(
         trainer=trainer,
-        init=jit(seeded(trainer.init, in_axes=(0, None))),
-        chunk=jit(seeded(trainer.chunk), donate_argnums=0),
+        init=init,
+        chunk=chunk,
         evaluate=jit(seeded(eval_one)),
         fold=jit(seeded(jax.random.fold_in, in_axes=(0, None))),
         multi=multi,
         num_seeds=num_seeds,
         compiled={},
+        placement=placement,
     )
+
+
+def _placed_init(init_fn: Callable, placement: Placement, jit: Callable) -> Callable:
+    """``init_fn`` jitted with its state's shardings as ``out_shardings`` (built on first
+    call, when the state's structure is known): every process makes its own shards."""
+    cache: dict[Any, Callable] = {}
+
+    def init(keys, agent_state):
+        shapes = jax.eval_shape(init_fn, keys, agent_state)
+        signature = (
+            str(jax.tree.structure(shapes)),
+            tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(shapes)),
+        )
+        if signature not in cache:
+            cache[signature] = jit(init_fn, out_shardings=placement.shardings(shapes))
+        return cache[signature](keys, agent_state)
+
+    return init
 
 
 def _check_programs(
@@ -220,6 +269,7 @@ def run(
     callback: Callable[[dict[str, Any]], None] | None = None,
     compiler_options: dict[str, Any] | None = None,
     programs: Programs | None = None,
+    devices: int | Sequence[jax.Device] | None = 1,
 ) -> tuple[TrainState, History]:
     """Trains for `train_config.num_chunks` chunks with logging, evaluation and checkpoints.
 
@@ -245,6 +295,8 @@ def run(
         programs: `compile_run`'s programs for this combination (same config up to
             ``num_chunks``, env, agent, compact replay and evaluation env); built here when
             None. Passing the same programs to several runs compiles once.
+        devices: devices to spread the state over (see `compile_run`); ignored when
+            ``programs`` is given (theirs are used). A run resumes on any device count.
 
     Returns:
         (final TrainState, History).
@@ -274,6 +326,7 @@ def run(
             eval_env=eval_env,
             eval_env_params=eval_env_params,
             compiler_options=compiler_options,
+            devices=devices,
         )
     _check_programs(programs, train_config, multi, num_seeds)
     keys = jnp.stack([jax.random.key(int(s)) for s in seeds]) if multi else key
@@ -294,9 +347,11 @@ def run(
         if history.compile_time_s
         else "compiled chunk reused"
     )
+    placed = programs.placement
     bar.print(
         f"{compiled_msg}; {programs.trainer.env_steps_per_chunk:,} "
         f"env steps and {programs.trainer.updates_per_chunk:,} updates per chunk"
+        + (f"; on {placed.describe()}" if placed.num_devices > 1 else "")
         + (f"; resuming after chunk {start_chunk}" if start_chunk else "")
     )
 
@@ -416,7 +471,7 @@ def _run_chunk(
     trainer, config = programs.trainer, programs.trainer.config
     t0 = time.perf_counter()
     state, metrics = compiled_chunk(state)
-    metrics = jax.device_get(metrics)  # one transfer for the check and the log
+    metrics = gather_to_host(metrics)  # one transfer for the check and the log
     wall = time.perf_counter() - t0
     record: dict[str, Any] = {"chunk": c + 1}
     env_steps = np.asarray(metrics.pop("env_steps"))
@@ -430,7 +485,17 @@ def _run_chunk(
     every = config.eval_every_chunks
     if every and ((c + 1) % every == 0 or c + 1 == num_chunks):
         t0 = time.perf_counter()
-        results = programs.evaluate(state.agent, programs.fold(eval_base, c + 1))
+        results = gather_to_host(programs.evaluate(state.agent, programs.fold(eval_base, c + 1)))
         record.update({f"eval/{k}": to_host(v) for k, v in results.items()})
         record["time/eval_s"] = time.perf_counter() - t0
     return state, record
+
+
+def gather_to_host(tree: PyTree) -> PyTree:
+    """NumPy copies of ``tree``'s arrays on this process, whatever processes hold their shards
+    (`jax.experimental.multihost_utils.process_allgather` under `jax.distributed`)."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
