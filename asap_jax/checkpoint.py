@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 from asap_jax import orbax_tree as tree_io
@@ -172,7 +173,9 @@ def save_checkpoint(
         save_root_metadata=False,
     )
     final = checkpoint_path(ckpt_dir, step)
-    items = ocp.args.Composite(state=ocp.args.PyTreeSave(state), meta=ocp.args.JsonSave(meta))
+    items = ocp.args.Composite(
+        state=ocp.args.PyTreeSave(_savable(state)), meta=ocp.args.JsonSave(meta)
+    )
     with tree_io.vacated(final) as replaced:
         manager = ocp.CheckpointManager(ckpt_dir, options=options)
         try:
@@ -186,6 +189,23 @@ def save_checkpoint(
     tree_io.fsync_tree(final)
     tree_io.remove(replaced)
     return final
+
+
+def _savable(tree: PyTree) -> PyTree:
+    """``tree`` as orbax can write it from every process of a `jax.distributed` run: arrays
+    that live on this process alone (computed the same on every process, e.g. a pretrained
+    network) become NumPy arrays, which orbax writes once; global arrays stay (each process
+    writes its shards). With one process ``tree`` is returned as it is."""
+    if jax.process_count() == 1:
+        return tree
+
+    def leaf(x):
+        local = isinstance(x, jax.Array) and x.is_fully_addressable
+        if local and not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return np.asarray(x)
+        return x
+
+    return jax.tree.map(leaf, tree)
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
@@ -379,7 +399,7 @@ def save_params(
         ck.save(
             path,
             args=ocp.args.Composite(
-                params=ocp.args.PyTreeSave(params), meta=ocp.args.JsonSave(meta)
+                params=ocp.args.PyTreeSave(_savable(params)), meta=ocp.args.JsonSave(meta)
             ),
         )
     tree_io.fsync_tree(path)

@@ -62,8 +62,12 @@ class HighwayCommand:
         num_envs: parallel environments of both SAC stages that collect experience (sets
             --critic-train.num-envs and --train.num-envs).
         devices: devices the training stages spread seeds and environments over (default:
-            as many local devices as split them evenly); not part of the run's settings, so a
-            run resumes on another count.
+            as many devices as split them evenly); not part of the run's settings, so a run
+            resumes on another count.
+        coordinator_address: host:port of process 0 of a multi-process run
+            (`jax.distributed`; every process runs the same command with its --process-id).
+        num_processes: processes of a multi-process run.
+        process_id: this process's index in a multi-process run.
         config: every setting of the pipeline.
     """
 
@@ -78,6 +82,11 @@ class HighwayCommand:
     devices: Annotated[
         int | None, tyro.conf.arg(help_behavior_hint="(default: all that split evenly)")
     ] = None
+    coordinator_address: Annotated[
+        str | None, tyro.conf.arg(help_behavior_hint="(default: one process)")
+    ] = None
+    num_processes: int | None = None
+    process_id: int | None = None
     config: Annotated[PipelineConfig, tyro.conf.arg(name="")] = dataclasses.field(
         default_factory=PipelineConfig
     )
@@ -229,8 +238,33 @@ def print_table(summary: dict) -> None:
     print("wall clock per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in wall.items()))
 
 
+def join_processes(argv: Sequence[str]) -> bool:
+    """Join the multi-process run that ``argv``'s ``--coordinator-address``, ``--num-processes``
+    and ``--process-id`` describe, before anything touches a device (choosing the default
+    preset asks for the backend); see `asap_jax.training.distributed`.
+
+    Raises:
+        ValueError: malformed or incomplete values.
+    """
+    import argparse
+
+    from asap_jax.training import distributed
+
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    for flag in ("--coordinator-address", "--num-processes", "--process-id"):
+        parser.add_argument(flag, type=str if flag == "--coordinator-address" else int)
+    try:
+        known, _ = parser.parse_known_args(list(argv))
+    except SystemExit:
+        raise ValueError(
+            "--num-processes and --process-id take integers, --coordinator-address host:port."
+        ) from None
+    return distributed.initialize(known.coordinator_address, known.num_processes, known.process_id)
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
+        join_processes(sys.argv[1:] if argv is None else argv)
         command = parse_args(argv)
         cfg = config_from_args(command)
     except ValueError as err:

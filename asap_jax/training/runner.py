@@ -339,9 +339,10 @@ def run(
     compiled_chunk, history.compile_time_s = _compiled_chunk(programs, state)
 
     logger = None
-    if run_dir is not None:
+    primary = jax.process_index() == 0  # under jax.distributed, process 0 writes the logs
+    if run_dir is not None and primary:
         logger = MetricsLogger(run_dir, tensorboard=tensorboard, history=history.records)
-    bar = ProgressBar(train_config.num_chunks, start_chunk, enabled=progress)
+    bar = ProgressBar(train_config.num_chunks, start_chunk, enabled=progress and primary)
     compiled_msg = (
         f"chunk compiled in {history.compile_time_s:.1f} s"
         if history.compile_time_s

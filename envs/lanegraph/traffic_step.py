@@ -48,6 +48,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs.fusion import materialize
 from envs.highway.config import EnvParams
@@ -70,7 +71,7 @@ from envs.traffic import idm_from_params, mobil_accepts
 
 CREEP_SPEED = 1.4  # m/s, lateral motion of a standing vehicle as if it crept at 5 km/h
 EGO_LANES = 2  # lanes the ego is entered on (those its body overlaps, nearest first)
-KEY_BIG = jnp.int32(2**31 - 1)
+KEY_BIG = np.int32(2**31 - 1)  # host constant: no device at import
 
 
 class LaneScene(NamedTuple):
