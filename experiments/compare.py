@@ -27,7 +27,7 @@ import tyro
 
 from asap_jax.files import FileValidationError
 from asap_jax.io import machine_info, write_json_atomic
-from asap_jax.training import FAST_COMPILE
+from asap_jax.training import FAST_COMPILE, distributed
 from asap_jax.training.sharding import resolve_devices
 from experiments import report
 from experiments.arena import (
@@ -202,7 +202,11 @@ class CompareCommand:
         analysis: markdown file whose text becomes the report's 'Analysis' section.
         progress: progress bars.
         devices: devices each training run spreads its seeds and environments over (default:
-            as many local devices as split them evenly).
+            as many devices as split them evenly).
+        coordinator_address: host:port of process 0 of a multi-process run
+            (`jax.distributed`; every process runs the same command with its --process-id).
+        num_processes: processes of a multi-process run.
+        process_id: this process's index in a multi-process run.
     """
 
     suite: SuiteName
@@ -216,6 +220,11 @@ class CompareCommand:
     devices: Annotated[
         int | None, tyro.conf.arg(help_behavior_hint="(default: all that split evenly)")
     ] = None
+    coordinator_address: Annotated[
+        str | None, tyro.conf.arg(help_behavior_hint="(default: one process)")
+    ] = None
+    num_processes: int | None = None
+    process_id: int | None = None
 
 
 def parse_args(argv: Sequence[str] | None = None) -> CompareCommand:
@@ -235,6 +244,11 @@ def parse_args(argv: Sequence[str] | None = None) -> CompareCommand:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        distributed.join_from_argv(sys.argv[1:] if argv is None else argv)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     args = parse_args(argv)
     out_dir = Path(args.out_dir or f"runs/compare-{args.suite}-{args.budget}")
     analysis = None

@@ -30,6 +30,7 @@ import asap_jax
 import envs
 import experiments
 from asap_jax.files import FileValidationError
+from asap_jax.training import distributed
 from envs.validation import NonFiniteLossError
 from experiments.pipeline import (
     RunDirError,
@@ -238,33 +239,9 @@ def print_table(summary: dict) -> None:
     print("wall clock per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in wall.items()))
 
 
-def join_processes(argv: Sequence[str]) -> bool:
-    """Join the multi-process run that ``argv``'s ``--coordinator-address``, ``--num-processes``
-    and ``--process-id`` describe, before anything touches a device (choosing the default
-    preset asks for the backend); see `asap_jax.training.distributed`.
-
-    Raises:
-        ValueError: malformed or incomplete values.
-    """
-    import argparse
-
-    from asap_jax.training import distributed
-
-    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    for flag in ("--coordinator-address", "--num-processes", "--process-id"):
-        parser.add_argument(flag, type=str if flag == "--coordinator-address" else int)
-    try:
-        known, _ = parser.parse_known_args(list(argv))
-    except SystemExit:
-        raise ValueError(
-            "--num-processes and --process-id take integers, --coordinator-address host:port."
-        ) from None
-    return distributed.initialize(known.coordinator_address, known.num_processes, known.process_id)
-
-
 def main(argv: list[str] | None = None) -> int:
     try:
-        join_processes(sys.argv[1:] if argv is None else argv)
+        distributed.join_from_argv(sys.argv[1:] if argv is None else argv)
         command = parse_args(argv)
         cfg = config_from_args(command)
     except ValueError as err:

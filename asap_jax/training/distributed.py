@@ -21,6 +21,9 @@ host's address; on SLURM or Cloud TPU ``--num-processes`` and ``--process-id`` c
 
 from __future__ import annotations
 
+import argparse
+from collections.abc import Sequence
+
 import jax
 
 from envs import validation
@@ -72,3 +75,27 @@ def initialize(
         process_id=process_id,
     )
     return True
+
+
+PROCESS_FLAGS = ("--coordinator-address", "--num-processes", "--process-id")
+
+
+def join_from_argv(argv: Sequence[str]) -> bool:
+    """`initialize` from a command line's ``--coordinator-address``, ``--num-processes`` and
+    ``--process-id`` (other flags are left to the command's parser). Call it first in
+    ``main``: choosing defaults can already ask JAX for its backend.
+
+    Raises:
+        ValueError: malformed or incomplete values.
+    """
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False, exit_on_error=False)
+    for flag in PROCESS_FLAGS:
+        parser.add_argument(flag, type=str if flag == "--coordinator-address" else int)
+    try:
+        known, _ = parser.parse_known_args(list(argv))
+    except (argparse.ArgumentError, SystemExit) as err:
+        raise ValueError(
+            f"{err}; --num-processes and --process-id take integers, --coordinator-address "
+            "host:port."
+        ) from None
+    return initialize(known.coordinator_address, known.num_processes, known.process_id)
