@@ -55,18 +55,35 @@ def fingerprint(sections: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def config_diff(saved: Any, current: Any, *, where: str = "file", prefix: str = "") -> list[str]:
-    """Human-readable differences between two JSON-able configurations, by dotted key."""
+def config_diff(
+    saved: Any,
+    current: Any,
+    *,
+    where: str = "file",
+    prefix: str = "",
+    new_unset_ok: bool = False,
+) -> list[str]:
+    """Human-readable differences between two JSON-able configurations, by dotted key.
+
+    With ``new_unset_ok``, a setting missing from ``saved`` whose current value is None (a
+    setting added since, left at "not set", i.e. the behaviour of the version without it) is
+    not a difference.
+    """
     if isinstance(saved, dict) and isinstance(current, dict):
         out = []
         for k in sorted(set(saved) | set(current), key=str):
             name = f"{prefix}.{k}" if prefix else str(k)
             if k not in saved:
-                out.append(f"{name}: missing in {where}, now {current[k]!r}")
+                if not (new_unset_ok and current[k] is None):
+                    out.append(f"{name}: missing in {where}, now {current[k]!r}")
             elif k not in current:
                 out.append(f"{name}: {saved[k]!r} in {where}, absent now")
             else:
-                out.extend(config_diff(saved[k], current[k], where=where, prefix=name))
+                out.extend(
+                    config_diff(
+                        saved[k], current[k], where=where, prefix=name, new_unset_ok=new_unset_ok
+                    )
+                )
         return out
     return [] if saved == current else [f"{prefix}: {saved!r} in {where}, {current!r} now"]
 

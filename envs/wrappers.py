@@ -122,8 +122,9 @@ class AutoResetWrapper(Wrapper):
 
     On the step that ends an episode, the returned observation and state belong to the new
     episode, ``info["final_observation"]`` holds the last observation of the finished one (on
-    other steps it equals the observation) and ``info["metrics"]`` still holds the finished
-    episode's metrics. The reset uses a key split from the step key.
+    other steps it equals the observation), ``info["scene"]`` its scene (when the wrapped env
+    has ``scene``) and ``info["metrics"]`` still holds the finished episode's metrics. The
+    reset uses a key split from the step key.
 
     Cost: under ``vmap`` both branches run, so every step also draws a reset state; the reset
     observation is computed only once, on the selected state.
@@ -140,6 +141,10 @@ class AutoResetWrapper(Wrapper):
         new_state = _select(done, reset_state, next_state)
         new_obs = _select(done, self.env.observe(reset_state, params), obs)
         info = dict(info, final_observation=obs)
+        if hasattr(self.env, "scene"):
+            # The scene ``final_observation`` is rendered from (compact replay re-renders it);
+            # dropped by XLA when nothing reads it.
+            info["scene"] = self.env.scene(next_state)
         return new_obs, new_state, reward, terminated, truncated, info
 
 

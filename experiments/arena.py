@@ -25,11 +25,11 @@ import numpy as np
 import envs
 from asap_jax import acting
 from asap_jax.agents.ppo import make_ppo
-from asap_jax.agents.sac import make_sac
+from asap_jax.agents.sac import SAC, make_sac
 from asap_jax.io import to_jsonable, write_json_atomic
 from asap_jax.latent import LatentSkillEnv
 from asap_jax.skill_env import SkillEnv
-from asap_jax.training import Programs, TrainConfig, compile_run, run
+from asap_jax.training import CompactReplay, Programs, TrainConfig, compile_run, run
 from asap_jax.training.runner import EVAL_KEY_SALT
 from experiments import report
 from experiments.latent_skills import LatentSkills, latent_stage
@@ -38,6 +38,7 @@ from experiments.stages import (
     Context,
     double_init,
     rl_seeds,
+    scene_replay,
     stage_actor,
     stage_critic,
     stage_demos,
@@ -253,10 +254,19 @@ class Arena:
                 setting.env_params,
                 setting.agent,
                 num_seeds=num_seeds,
+                compact=self.compact(setting),
                 compiler_options=self.compiler_options,
                 devices=self.devices,
             ),
         )
+
+    def compact(self, setting: Setting) -> CompactReplay | None:
+        """The scene replay of ``setting``'s SAC when the budget stores scenes (PPO keeps no
+        replay), one object per training env."""
+        if not self.budget.pipeline.stores_scenes or not isinstance(setting.agent, SAC):
+            return None
+        env = setting.train_env
+        return self._get(("compact", id(env)), lambda: scene_replay(self.env, self.env_params, env))
 
     def evaluator(
         self, setting: Setting, num_episodes: int, max_steps: int

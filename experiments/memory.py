@@ -1,11 +1,12 @@
 """Memory every pipeline stage needs, computed from the configuration and checked at start-up.
 
 The replay buffers dominate: a 200 × 200 × 5 uint8 BEV transition (obs and next obs) is 400 KB,
-so the paper preset's critic pretraining (one buffer of 100 k transitions) needs 37 GiB and its
-final stage (3 seeds) 112 GiB. ``build_context`` calls ``check_needs`` before it writes
-``config.json``, so a run that cannot fit is refused before any stage starts, with every
-stage's number. The replay sizes come from the same functions that size (and check) the
-buffers at construction (``asap_jax.training.replay_item_spec``,
+so the paper preset's critic pretraining (one buffer of 100 k transitions) would need 37 GiB and
+its final stage (3 seeds) 112 GiB; storing scenes instead (``PipelineConfig.replay_scenes``, the
+default for the BEV) takes 12 kB per transition (1.1 and 3.3 GiB). ``build_context`` calls
+``check_needs`` before it writes ``config.json``, so a run that cannot fit is refused before any
+stage starts, with every stage's number. The replay sizes come from the same functions that
+size (and check) the buffers at construction (``asap_jax.training.replay_item_spec``,
 ``asap_jax.agents.replay.replay_memory_bytes``).
 """
 
@@ -59,6 +60,7 @@ def stage_needs(
     obs_dtype: Any,
     action_size: int,
     scene_bytes: int,
+    scene_spec: Any = None,
 ) -> list[StageNeed]:
     """Bytes each stage of ``config``'s pipeline needs at its peak (pure arithmetic).
 
@@ -67,6 +69,8 @@ def stage_needs(
         obs_shape, obs_dtype: one observation of the agents.
         action_size: skill parameters per action.
         scene_bytes: bytes of one scene state (demonstrations store one per skill boundary).
+        scene_spec: the scene's shape structs; with ``config.stores_scenes`` the replay holds
+            scenes rather than observations.
 
     Returns:
         One ``StageNeed`` per stage, in pipeline order (``expert_rl`` only for
@@ -74,7 +78,8 @@ def stage_needs(
     """
     obs_spec = jax.ShapeDtypeStruct(tuple(obs_shape), np.dtype(obs_dtype))
     obs_bytes = _tree_bytes(obs_spec)
-    item = replay_item_spec(obs_spec, action_size)
+    stored = scene_spec if config.stores_scenes and scene_spec is not None else obs_spec
+    item = replay_item_spec(stored, action_size)
     item_bytes = _tree_bytes(item)
     h = config.horizon
     e = config.demo_episodes
@@ -164,6 +169,7 @@ def needs_of(
         obs_dtype=env.observation_dtype,
         action_size=action_size,
         scene_bytes=_tree_bytes(scene),
+        scene_spec=scene,
     )
 
 

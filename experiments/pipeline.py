@@ -178,8 +178,9 @@ def open_run_dir(
             f"{path} already holds a run ({held}); pass --resume to continue it, choose "
             f"another {dir_option}, or delete {path} to start over."
         )
-    if saved != spec:
-        diff = config_diff(saved, spec, where=spec_name)
+    # A setting added since the run started, left unset, is the run's own behaviour.
+    diff = config_diff(saved, spec, where=spec_name, new_unset_ok=True)
+    if diff:
         raise RunDirError(
             f"{path} holds a run with a different configuration (differs in: "
             + ", ".join(sorted({d.split(":")[0].split(".")[0] for d in diff}))

@@ -137,6 +137,9 @@ class PipelineConfig:
         eval_episodes: held-out evaluation episodes per seed (fresh seeds).
         eval_max_decisions: decision budget per evaluation episode.
         gif_episodes: evaluation episodes drawn as GIFs.
+        replay_scenes: SAC replay stores scenes (a few kB) instead of observations and
+            re-renders each sampled batch (a 200 x 200 x 5 BEV is 200 kB); None: for BEV
+            observations.
     """
 
     preset: PresetName = "cpu"
@@ -162,6 +165,7 @@ class PipelineConfig:
     eval_episodes: int = 100
     eval_max_decisions: int = 300
     gif_episodes: int = 1
+    replay_scenes: bool | None = None
 
     def __post_init__(self):
         owner = "PipelineConfig"
@@ -183,6 +187,8 @@ class PipelineConfig:
             count(name, getattr(self, name), lo=1)
         count("gif_episodes", self.gif_episodes, lo=0)
         validation.check_bool(owner, "demo_successful_only", self.demo_successful_only)
+        if self.replay_scenes is not None:
+            validation.check_bool(owner, "replay_scenes", self.replay_scenes)
         for name, cls in (
             ("env", envs.HighwayConfig),
             ("env_params", EnvParamsOverrides),
@@ -210,6 +216,13 @@ class PipelineConfig:
     def replace(self, **changes: Any) -> PipelineConfig:
         """A copy with ``changes`` (validated again)."""
         return dataclasses.replace(self, **changes)
+
+    @property
+    def stores_scenes(self) -> bool:
+        """Whether SAC replay holds scenes (``replay_scenes``, by default for the BEV)."""
+        if self.replay_scenes is None:
+            return self.env.observation == "bev"
+        return self.replay_scenes
 
     def make_env(self) -> tuple[envs.HighwayEnv, envs.EnvParams]:
         """The control-space environment and its parameters."""

@@ -33,7 +33,7 @@ from asap_jax.files import FileValidationError, read_json
 from asap_jax.io import to_jsonable, write_json_atomic
 from asap_jax.priors import pretrain_actor
 from asap_jax.skill_env import SkillEnv
-from asap_jax.training import TrainConfig, run
+from asap_jax.training import CompactReplay, TrainConfig, run
 from experiments.artifacts import (
     demos_sections,
     read_params,
@@ -114,6 +114,22 @@ class Context:
         caller holding `asap_jax.training.Programs` built for it can reuse them)."""
         return envs.AutoResetWrapper(self.skill_env)
 
+    @functools.cached_property
+    def compact(self) -> CompactReplay | None:
+        """The scene replay of ``train_env`` when ``config.stores_scenes``, else None."""
+        if not self.config.stores_scenes:
+            return None
+        return scene_replay(self.env, self.env_params, self.train_env)
+
+
+def scene_replay(env: Any, env_params: Any, train_env: Any) -> CompactReplay:
+    """SAC replay of scenes for ``train_env`` (any auto-resetting wrapper of the scene env
+    ``env``): its transitions store ``train_env.scene(state)``, each sampled batch is
+    rendered back with ``env.observe`` (exactly the observation the env returned)."""
+    return CompactReplay(
+        render_fn=lambda scene: env.observe(scene, env_params), scene_fn=train_env.scene
+    )
+
 
 def timed(ctx: Context, stage: str, fn: Callable[[], Any]) -> Any:
     start = time.perf_counter()
@@ -192,6 +208,7 @@ def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
             resume=True,
             progress=ctx.progress,
             devices=ctx.devices,
+            compact=ctx.compact,
         )
         if history.interrupted:
             raise StageInterrupted("RL expert training", expert_dir / "checkpoints")
@@ -390,6 +407,7 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
             init_state=init,
             progress=ctx.progress,
             devices=ctx.devices,
+            compact=ctx.compact,
         )
 
     state, history = timed(ctx, "critic_pretrain", train)
@@ -459,6 +477,7 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
             init_state=init_state,
             progress=ctx.progress,
             devices=ctx.devices,
+            compact=ctx.compact,
         )
 
     state, history = timed(ctx, name, train)

@@ -136,3 +136,17 @@ def test_machine_info_has_the_one_schema_and_is_json_able():
     assert isinstance(info["cpu"], str) and info["cpu"]
     assert info["load_average"] is None or len(info["load_average"]) == 3
     assert json.loads(json.dumps(info)) == info
+
+
+def test_a_new_setting_left_unset_is_not_a_difference():
+    from asap_jax.files import config_diff
+
+    saved = {"a": 1, "b": {"c": 2}}
+    now = {"a": 1, "b": {"c": 2, "new": None}, "other": 3}
+    assert config_diff(saved, now, where="x.json") == [
+        "b.new: missing in x.json, now None",
+        "other: missing in x.json, now 3",
+    ]
+    assert config_diff(saved, now, where="x.json", new_unset_ok=True) == [
+        "other: missing in x.json, now 3"
+    ]

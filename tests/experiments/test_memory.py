@@ -13,9 +13,27 @@ from experiments.presets import preset
 GIB = 2**30
 
 
+PAPER_OBS_REPLAY = preset("paper").replace(replay_scenes=False)
+
+
 @pytest.fixture(scope="module")
 def paper_needs():
-    return {n.stage: n for n in memory.pipeline_needs(preset("paper"))}
+    """The paper preset with observations (not scenes) in replay."""
+    return {n.stage: n for n in memory.pipeline_needs(PAPER_OBS_REPLAY)}
+
+
+def test_the_paper_preset_fits_one_gpu_by_storing_scenes():
+    cfg = preset("paper")
+    assert cfg.stores_scenes  # the default for the BEV
+    needs = {n.stage: n for n in memory.pipeline_needs(cfg)}
+    env, params = cfg.make_env()
+    scene = jax.eval_shape(lambda k: env.reset_state(k, params), jax.random.PRNGKey(0))
+    item = replay_item_spec(scene, 4)
+    assert needs["critic"].bytes == replay_memory_bytes(100_000, item)
+    assert needs["asap_rl"].bytes == replay_memory_bytes(100_000, item, 3)
+    assert needs["critic"].bytes < 2 * GIB and needs["asap_rl"].bytes < 4 * GIB
+    memory.check_needs(needs.values(), available=80 * GIB, where="an 80 GB GPU")
+    assert not preset("cpu").stores_scenes  # vector observations are smaller than scenes
 
 
 def test_the_paper_preset_needs_are_the_replay_formulas(paper_needs):
@@ -51,7 +69,7 @@ def test_the_paper_preset_is_refused_at_start_up_with_every_stage_listed(
     lines = []
     with pytest.raises(MemoryError, match=r"critic pretraining: 37\.3 GiB"):
         build_context(
-            preset("paper"), run_dir, resume=False, log=lines.append, available_memory=8 * GIB
+            PAPER_OBS_REPLAY, run_dir, resume=False, log=lines.append, available_memory=8 * GIB
         )
     assert not (run_dir / "config.json").exists()
     assert lines[0].startswith("memory per stage (available: 8.0 GiB")
@@ -64,7 +82,8 @@ def test_the_cli_exits_2_on_a_refusal(tmp_path, monkeypatch, capsys):
         "experiments.pipeline.available_memory_bytes", lambda: (GIB * 3 // 10, "host RAM")
     )
     args = ["--preset", "smoke", "--run-dir", str(tmp_path / "r"), "--no-progress"]
-    assert highway.main([*args, "--observation", "bev", "--bev-size", "200"]) == 2
+    bev = ["--observation", "bev", "--bev-size", "200", "--replay-scenes", "False"]
+    assert highway.main([*args, *bev]) == 2
     captured = capsys.readouterr()
     assert "Too big: asap_rl." in captured.err
     assert "asap_rl" in captured.out  # the per-stage table came first
