@@ -26,7 +26,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -379,33 +379,19 @@ class LatentSkillsCommand:
         kind: "taec" (task-agnostic trajectories) or "spirl" (demonstrations and a prior).
         out: output folder.
         seed: PRNG seed of data, training and splits.
-        horizon: T, simulation steps per skill (the original: 10).
-        num_steps: VAE updates.
-        batch_size: VAE minibatch size.
-        beta: weight of the VAE's KL term (m² per nat).
-        learning_rate: VAE Adam step size.
-        num_trajectories: task-agnostic trajectories (taec).
-        control_hold_steps: steps each random control is held (taec).
         demo_episodes: rule-expert episodes (spirl).
         demo_max_steps: simulation steps per expert episode (spirl).
-        prior_steps: prior updates (spirl).
         prior_hidden_sizes: the prior's MLP widths: those of the SAC actor it will regularise.
+        config: the training settings (``--horizon``, ``--num-steps``, ``--beta``, ...).
     """
 
     kind: LatentKind
     out: str
     seed: int = 0
-    horizon: int = 10
-    num_steps: int = 3000
-    batch_size: int = 256
-    beta: float = 1e-3
-    learning_rate: float = 2e-3
-    num_trajectories: int = 8192
-    control_hold_steps: int = 5
     demo_episodes: int = 64
     demo_max_steps: int = 400
-    prior_steps: int = 2000
     prior_hidden_sizes: tuple[int, ...] = (256, 256)
+    config: Annotated[LatentSkillsConfig, tyro.conf.arg(name="")] = LatentSkillsConfig()
 
     def __post_init__(self):
         owner = "LatentSkillsCommand"
@@ -414,23 +400,10 @@ class LatentSkillsCommand:
         for name in ("demo_episodes", "demo_max_steps"):
             validation.check_int(owner, name, getattr(self, name), lo=2)
         validation.check_int_tuple(owner, "prior_hidden_sizes", self.prior_hidden_sizes, lo=1)
-        self.config()  # validates the training settings
+        validation.check_type(owner, "config", self.config, LatentSkillsConfig)
         out = Path(self.out)
         if out.exists() and not out.is_dir():
             raise ValueError(f"{owner}.out must be a folder; {self.out!r} is a file.")
-
-    def config(self) -> LatentSkillsConfig:
-        """The training settings of the command line."""
-        return LatentSkillsConfig(
-            horizon=self.horizon,
-            num_steps=self.num_steps,
-            batch_size=self.batch_size,
-            beta=self.beta,
-            learning_rate=self.learning_rate,
-            num_trajectories=self.num_trajectories,
-            control_hold_steps=self.control_hold_steps,
-            prior_steps=self.prior_steps,
-        )
 
 
 def run(args: LatentSkillsCommand, command: str) -> dict:
@@ -446,12 +419,12 @@ def run(args: LatentSkillsCommand, command: str) -> dict:
             env_params,
             jax.random.split(key, 3)[0],
             num_episodes=args.demo_episodes,
-            horizon=args.horizon,
+            horizon=args.config.horizon,
             max_steps=args.demo_max_steps,
         )
     skills = train_latent_skills(
         args.kind,
-        args.config(),
+        args.config,
         env,
         env_params,
         key,

@@ -72,3 +72,14 @@ def test_spirl_needs_demonstrations_and_settings_are_checked(smoke_env):
         latent_skills.LatentSkillsConfig(prior_max_pairs=1)
     with pytest.raises(ValueError, match=r"LatentSkillsConfig\.learning_rate"):
         latent_skills.LatentSkillsConfig(learning_rate=0.0)
+
+
+def test_the_command_line_refuses_bad_settings_with_the_field_named(tmp_path, capsys):
+    assert latent_skills.main(["--kind", "taec", "--out", str(tmp_path), "--num-steps", "0"]) == 2
+    assert "LatentSkillsConfig.num_steps" in capsys.readouterr().err
+    a_file = tmp_path / "f"
+    a_file.write_text("")
+    with pytest.raises(SystemExit) as exit_info:  # tyro reports the parse-time error
+        latent_skills.main(["--kind", "spirl", "--out", str(a_file)])
+    assert exit_info.value.code == 2
+    assert "is a file" in capsys.readouterr().err
