@@ -401,9 +401,12 @@ class LatentSkillsCommand:
             validation.check_int(owner, name, getattr(self, name), lo=2)
         validation.check_int_tuple(owner, "prior_hidden_sizes", self.prior_hidden_sizes, lo=1)
         validation.check_type(owner, "config", self.config, LatentSkillsConfig)
+
+    def check_out(self) -> None:
+        """Refuse an ``out`` that is a file (checked by ``main``, before any work)."""
         out = Path(self.out)
         if out.exists() and not out.is_dir():
-            raise ValueError(f"{owner}.out must be a folder; {self.out!r} is a file.")
+            raise ValueError(f"--out must be a folder; {self.out!r} is a file.")
 
 
 def run(args: LatentSkillsCommand, command: str) -> dict:
@@ -446,6 +449,11 @@ def main(argv: list[str] | None = None) -> int:
             prog="python -m experiments.latent_skills",
             description=__doc__,
         )
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    try:
+        args.check_out()
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

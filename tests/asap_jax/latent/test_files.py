@@ -79,7 +79,5 @@ def test_the_command_line_refuses_bad_settings_with_the_field_named(tmp_path, ca
     assert "LatentSkillsConfig.num_steps" in capsys.readouterr().err
     a_file = tmp_path / "f"
     a_file.write_text("")
-    with pytest.raises(SystemExit) as exit_info:  # tyro reports the parse-time error
-        latent_skills.main(["--kind", "spirl", "--out", str(a_file)])
-    assert exit_info.value.code == 2
-    assert "is a file" in capsys.readouterr().err
+    assert latent_skills.main(["--kind", "spirl", "--out", str(a_file)]) == 2
+    assert "--out must be a folder" in capsys.readouterr().err
