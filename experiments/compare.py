@@ -29,6 +29,7 @@ from asap_jax.files import FileValidationError
 from asap_jax.io import machine_info, write_json_atomic
 from asap_jax.training import FAST_COMPILE, distributed
 from asap_jax.training.sharding import resolve_devices
+from envs.validation import NonFiniteLossError
 from experiments import report
 from experiments.arena import (
     Arena,
@@ -285,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     except (RunDirError, FileValidationError, MemoryError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except NonFiniteLossError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as err:
         # A prior stage (e.g. critic pretraining) stopped: its checkpoint is saved, its
         # artifact not written.

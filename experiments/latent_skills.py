@@ -36,7 +36,7 @@ import tyro
 import envs
 from asap_jax import checkpoint as ckpt
 from asap_jax.demos import collect_rule_expert
-from asap_jax.files import FileValidationError, read_json
+from asap_jax.files import FileValidationError, config_diff, read_json
 from asap_jax.io import to_jsonable, write_json_atomic
 from asap_jax.latent import data as data_lib
 from asap_jax.latent import prior as prior_lib
@@ -223,6 +223,11 @@ def train_latent_skills(
     )
     vae_params, history = vae.train_vae(train_config, data, vae_key)
     history = _history(history)
+    validation.check_finite_metrics(
+        history,
+        where=f"the {kind} trajectory VAE's training",
+        hint="Lower --learning-rate or --beta; the parameters were not saved.",
+    )
     summary.update(
         vae_history=history,
         heldout_trajectories=vae.holdout_size(num, train_config.holdout_fraction),
@@ -253,10 +258,17 @@ def train_latent_skills(
             "(observation, z) pairs"
         )
         prior_params, prior_history = prior_lib.train_prior(prior_config, obs, latents, prior_key)
+        prior_history = _history(prior_history)
+        # The prior keeps its best held-out row, so a diverged run would pass silently.
+        validation.check_finite_metrics(
+            prior_history,
+            where="the SPiRL skill prior's training",
+            hint="The parameters were not saved.",
+        )
         summary.update(
             prior_config=to_jsonable(prior_config),
             prior_pairs=len(pairs),
-            prior_history=_history(prior_history),
+            prior_history=prior_history,
         )
     summary["seconds"] = time.perf_counter() - start
     return LatentSkills(kind, vae_params, prior_params, prior_config, summary)
@@ -337,13 +349,8 @@ def latent_stage(
         skills = load_latent_skills(out, env)
         model = vae.VAEConfig.for_env(env.config, horizon=config.horizon)
         wanted = _settings(kind, config, model, prior_network)
-        stored = skills.summary.get("settings")
-        if stored != wanted:
-            diff = [
-                f"{k}: {(stored or {}).get(k)!r} stored, {v!r} now"
-                for k, v in wanted.items()
-                if (stored or {}).get(k) != v
-            ]
+        diff = config_diff(skills.summary.get("settings") or {}, wanted, where=SUMMARY_NAME)
+        if diff:
             raise FileValidationError(
                 f"{out} holds latent skills trained with other settings ({'; '.join(diff)}); "
                 "delete the folder to train them again."
@@ -460,6 +467,9 @@ def main(argv: list[str] | None = None) -> int:
     command = "python -m experiments.latent_skills " + shlex.join(argv)
     try:
         summary = run(args, command)
+    except validation.NonFiniteLossError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except (ValueError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -212,10 +212,7 @@ def _placed_init(init_fn: Callable, placement: Placement, jit: Callable) -> Call
 
     def init(keys, agent_state):
         shapes = jax.eval_shape(init_fn, keys, agent_state)
-        signature = (
-            str(jax.tree.structure(shapes)),
-            tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(shapes)),
-        )
+        signature = _signature(shapes)
         if signature not in cache:
             cache[signature] = jit(init_fn, out_shardings=placement.shardings(shapes))
         return cache[signature](keys, agent_state)
@@ -443,13 +440,17 @@ def _restore(
     return state, int(meta["step"]), meta["extras"].get("history", [])
 
 
+def _signature(tree: PyTree) -> tuple:
+    """A hashable key of ``tree``'s structure, shapes and dtypes (arrays or shape structs)."""
+    return str(jax.tree.structure(tree)), tuple(
+        (x.shape, str(x.dtype)) for x in jax.tree.leaves(tree)
+    )
+
+
 def _compiled_chunk(programs: Programs, state: TrainState) -> tuple[Callable, float]:
     """The chunk compiled ahead of time for ``state``'s signature, and the seconds it took
     (0 when ``programs`` had compiled it for an earlier run)."""
-    signature = (
-        str(jax.tree.structure(state)),
-        tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(state)),
-    )
+    signature = _signature(state)
     compiled = programs.compiled.get(signature)
     if compiled is not None:
         return compiled, 0.0

@@ -81,3 +81,18 @@ def test_the_command_line_refuses_bad_settings_with_the_field_named(tmp_path, ca
     a_file.write_text("")
     assert latent_skills.main(["--kind", "spirl", "--out", str(a_file)]) == 2
     assert "--out must be a folder" in capsys.readouterr().err
+
+
+def test_a_diverged_training_is_refused_and_nothing_is_saved(tmp_path, smoke_env, monkeypatch):
+    env, params = smoke_env
+    real = vae.train_vae
+
+    def diverged(config, data, key):
+        params_, history = real(config, data, key)
+        return params_, history | {"train/loss": jnp.full_like(history["train/loss"], jnp.nan)}
+
+    monkeypatch.setattr(vae, "train_vae", diverged)
+    out = tmp_path / "latent-taec"
+    with pytest.raises(latent_skills.validation.NonFiniteLossError, match=r"train/loss=nan"):
+        latent_skills.latent_stage(out, "taec", TINY, env, params, jax.random.PRNGKey(0))
+    assert not out.exists()
