@@ -186,8 +186,10 @@ class Case:
 
 CASES = (
     Case("vector 32", (32,), jnp.float32, "mlp", 200, 64, 50),
+    Case("BEV 64×64×5", (64, 64, 5), jnp.uint8, "patch", 100, 16, 10),
     Case("BEV 64×64×5", (64, 64, 5), jnp.uint8, "light", 20, 16, 10),
     Case("BEV 64×64×5", (64, 64, 5), jnp.uint8, "paper", 5, 16, 5),
+    Case("BEV 200×200×5", (200, 200, 5), jnp.uint8, "patch", 10, 8, 3),
     Case("BEV 200×200×5", (200, 200, 5), jnp.uint8, "light", 3, 8, 3),
     Case("BEV 200×200×5", (200, 200, 5), jnp.uint8, "paper", 1, 4, 2),
 )
@@ -221,7 +223,7 @@ def main(argv: list[str] | None = None) -> None:
     real = _real_highway_env(64) if args.real_env else None
     extra = []
     if real is not None:
-        extra.append(("highway BEV 64×64×5 (real env)", real, "light"))
+        extra.append(("highway BEV 64×64×5 (real env)", real, "patch"))
     for case in cases:
         sac = make_sac(SACConfig(architecture=case.architecture), case.obs_shape, case.dtype, 2)
         params = jax.eval_shape(sac.init, jax.random.key(0))

@@ -41,7 +41,7 @@ from experiments.pipeline import (
 from experiments.presets import PRESETS, EnvParamsOverrides, PipelineConfig, preset, resolve
 from experiments.summary import SUMMARY_METRICS
 
-# Flags of earlier versions, each the same as the flag it names.
+# Short and earlier flags, each the same as the flag it names.
 FLAG_ALIASES = {
     "--critic-updates": "--critic-pretrain-updates",
     "--pretrain-epochs": "--actor-pretrain.epochs",
@@ -49,6 +49,7 @@ FLAG_ALIASES = {
     "--rl-chunks": "--train.num-chunks",
     "--observation": "--env.observation",
     "--bev-size": "--env.bev.size-px",
+    "--network": "--sac.architecture",
 }
 
 

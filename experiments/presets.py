@@ -1,4 +1,4 @@
-"""Presets of the ASAP-RL pipeline (``smoke``, ``cpu``, ``paper``) as plain dataclasses.
+"""Presets of the ASAP-RL pipeline (``smoke``, ``cpu``, ``cpu-bev``, ``paper``) as dataclasses.
 
 ``PipelineConfig`` gathers every setting of the pipeline: the environment's static
 ``HighwayConfig`` (shapes, road, observation), overrides of its traced ``EnvParams``
@@ -24,7 +24,7 @@ from asap_jax.skills import RecoveryConfig
 from asap_jax.training import TrainConfig
 from envs import validation
 
-PresetName = Literal["smoke", "cpu", "paper"]
+PresetName = Literal["smoke", "cpu", "cpu-bev", "paper"]
 PRESETS: tuple[str, ...] = typing.get_args(PresetName)
 
 
@@ -107,8 +107,9 @@ class PipelineConfig:
 
     Attributes:
         preset: the preset the other defaults come from: smoke (seconds per stage, for tests),
-            cpu (vector observations, a 2-core CPU in under an hour), paper (200 x 200 x 5 BEV
-            and the paper's networks, for a GPU).
+            cpu (vector observations, a 2-core CPU in under an hour), cpu-bev (the cpu preset
+            from a 64 x 64 x 5 BEV of the same 100 m x 100 m and the shared patch encoder),
+            paper (200 x 200 x 5 BEV and the paper's networks, for a GPU).
         seed: base seed; stage k uses seed + k, and seed i of the final RL stage is
             seed + 100 + i.
         num_seeds: seeds of the final ASAP-RL stage, trained together in one ``vmap``.
@@ -267,6 +268,10 @@ def preset(name: str) -> PipelineConfig:
     an MLP (SAC on the BEV is compute-bound on a CPU: about 1 update/s), a 3-block road (about
     250 m, the first 200 m with dense traffic), the time limit as a terminal (as the original;
     the vector observation carries the remaining time), 512 perturbed rule-expert episodes.
+    ``cpu-bev``: the ``cpu`` preset learning from the paper's observation on a CPU: the 5-channel
+    BEV of the same 100 m × 100 m at 64 × 64 (1.5625 m/px), the ``patch`` networks (one
+    space-to-depth encoder shared by actor and critics, critic gradient only), scene replay,
+    and the time limit as a truncation (the image does not show the remaining time).
     ``smoke``: seconds per stage, for tests and CI (tiny road, few vehicles, tiny budgets).
     """
     if name not in PRESETS:
@@ -293,7 +298,7 @@ def preset(name: str) -> PipelineConfig:
     )
     if name == "paper":
         return paper
-    if name == "cpu":
+    if name in ("cpu", "cpu-bev"):
         cpu_train = TrainConfig(
             num_chunks=30,
             iterations_per_chunk=250,
@@ -305,7 +310,7 @@ def preset(name: str) -> PipelineConfig:
             eval_max_steps=150,
             checkpoint_every_chunks=2,
         )
-        return paper.replace(
+        cpu = paper.replace(
             preset="cpu",
             env=envs.HighwayConfig(num_blocks=3, timeout_is_terminal=True),
             demo_episodes=512,
@@ -316,6 +321,15 @@ def preset(name: str) -> PipelineConfig:
             sac=SACConfig(),
             train=cpu_train,
             eval_max_decisions=150,
+        )
+        if name == "cpu":
+            return cpu
+        bev = envs.BEVConfig(size_px=64, meters_per_px=100.0 / 64)
+        return cpu.replace(
+            preset="cpu-bev",
+            # The BEV does not show the remaining time, so the time limit is a truncation.
+            env=dataclasses.replace(cpu.env, observation="bev", bev=bev, timeout_is_terminal=False),
+            sac=SACConfig(architecture="patch"),
         )
     smoke_train = TrainConfig(
         num_chunks=2,
@@ -354,8 +368,8 @@ def resolve(cfg: PipelineConfig, *, num_envs: int | None = None) -> PipelineConf
     1. ``num_envs``, when given, is the number of parallel environments of both SAC stages
        that collect experience: critic pretraining (``critic_train``) and ASAP-RL (``train``).
     2. The MLP is meant for vector observations: with ``env.observation == "bev"``, a
-       ``sac.architecture`` of ``"mlp"`` becomes ``"light"`` (the small CNN for CPUs); the
-       ``"light"`` and ``"paper"`` CNNs are kept.
+       ``sac.architecture`` of ``"mlp"`` becomes ``"patch"`` (the fast shared encoder); the
+       image architectures are kept.
 
     Raises:
         ValueError: a resulting setting is invalid (e.g. ``num_envs`` < 1), named.
@@ -365,5 +379,5 @@ def resolve(cfg: PipelineConfig, *, num_envs: int | None = None) -> PipelineConf
         changes["train"] = dataclasses.replace(cfg.train, num_envs=num_envs)
         changes["critic_train"] = dataclasses.replace(cfg.critic_train, num_envs=num_envs)
     if cfg.env.observation == "bev" and cfg.sac.architecture == "mlp":
-        changes["sac"] = dataclasses.replace(cfg.sac, architecture="light")
+        changes["sac"] = dataclasses.replace(cfg.sac, architecture="patch")
     return cfg.replace(**changes) if changes else cfg

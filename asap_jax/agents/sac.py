@@ -6,6 +6,11 @@ critics) → α step → Polyak targets θ' ← (1 − τ) θ' + τ θ. With `pr
 log-ratio to a frozen prior actor (SPiRL-style KL). With `freeze_actor_updates = N`, the first N
 updates leave the actor, α and their optimiser states untouched while the critics train (critic
 pretraining, reference §7.3).
+
+With a shared-encoder architecture (`"patch"`) the critics' encoder is the only one trained (by
+the critic loss), the actor's copy of it is refreshed after every update, and the encoder is
+frozen together with the actor: while `freeze_actor_updates` holds, the critics' heads learn on
+the actor's own features, so a pretrained actor sees the features it was trained on.
 """
 
 from __future__ import annotations
@@ -40,7 +45,8 @@ class SACConfig:
         actor_lr, critic_lr, alpha_lr: Adam learning rates.
         init_alpha: initial temperature α (learned in log space).
         target_entropy: entropy target; None means −action_size.
-        architecture: "mlp" (vector obs), "light" (CPU images) or "paper" (§7.1 ConvQAC).
+        architecture: "mlp" (vector obs), "patch" (fast images, one encoder shared by actor
+            and critics), "light" (a small CNN per network) or "paper" (§7.1 ConvQAC).
         hidden_sizes: MLP widths for architecture "mlp".
         freeze_actor_updates: for the first N updates, only the critics learn.
         prior_kl: replace log π by the log-ratio to a frozen prior actor (needs prior params in
@@ -177,6 +183,8 @@ def make_sac(
     target_entropy = (
         -float(action_size) if config.target_entropy is None else float(config.target_entropy)
     )
+    shared = networks.shares_encoder(config.architecture)
+    target_of = networks.heads_only if shared else (lambda params: params)
     losses = make_losses(
         actor,
         critic,
@@ -224,8 +232,9 @@ def make_sac(
         """Initial state from given networks (double initialisation, reference §7.3).
 
         Networks not given are freshly initialised; the target critics default to the given
-        critics; optimiser states are fresh, log α restarts at log(init_alpha) and the update
-        counter at 0 (so `freeze_actor_updates` counts from this state).
+        critics (their heads, with a shared encoder); optimiser states are fresh, log α restarts
+        at log(init_alpha) and the update counter at 0 (so `freeze_actor_updates` counts from
+        this state).
 
         Args:
             key: PRNG key for the networks that are not given.
@@ -233,6 +242,9 @@ def make_sac(
             critic_params: e.g. from critic pretraining (a SACState's `critic_params`).
             target_critic_params: defaults to `critic_params` when that is given.
             prior_actor_params: frozen prior for `prior_kl` (required then; ignored otherwise).
+
+        With a shared encoder the critics' encoder is the shared one: given critics pass theirs
+        to the actor; otherwise the critics start from the given (or fresh) actor's encoder.
         """
         actor_key, critic_key = jax.random.split(key)
         dummy_obs = jnp.zeros((1, *obs_shape), obs_dtype)
@@ -242,12 +254,18 @@ def make_sac(
         if actor_params is None:
             actor_params = fresh_actor
         _check_like("actor_params", actor_params, fresh_actor)
+        critic_given = critic_params is not None
         if critic_params is None:
             critic_params = fresh_critic
         _check_like("critic_params", critic_params, fresh_critic)
+        if shared:
+            if critic_given:
+                actor_params = networks.with_encoder(actor_params, critic_params)
+            else:
+                critic_params = networks.with_encoder(critic_params, actor_params)
         if target_critic_params is None:
-            target_critic_params = critic_params
-        _check_like("target_critic_params", target_critic_params, fresh_critic)
+            target_critic_params = target_of(critic_params)
+        _check_like("target_critic_params", target_critic_params, target_of(fresh_critic))
         if config.prior_kl:
             if prior_actor_params is None:
                 raise ValueError(
@@ -295,9 +313,14 @@ def make_sac(
         next_key, actor_key = jax.random.split(key)
         alpha = jnp.exp(state.log_alpha)
         prior = state.prior_actor_params
+        # Critic pretraining: actor, α and their Adam moments stay as they were.
+        frozen = state.num_updates < config.freeze_actor_updates
+
+        def keep_if_frozen(new: PyTree, old: PyTree) -> PyTree:
+            return jax.tree.map(lambda n, o: jnp.where(frozen, o, n), new, old)
 
         # 1. critic step against the soft target from the online actor's a' ~ π(·|s').
-        (critic_loss, (q, target)), critic_grads = jax.value_and_grad(
+        (critic_loss, (q, target, feature)), critic_grads = jax.value_and_grad(
             losses.critic_loss, has_aux=True
         )(
             state.critic_params,
@@ -308,35 +331,36 @@ def make_sac(
             batch,
             next_key,
         )
+        if shared:  # the shared encoder is part of the actor's input: frozen with it
+            encoder_grads = critic_grads["params"]["encoder"]
+            zeros = jax.tree.map(jnp.zeros_like, encoder_grads)
+            masked = keep_if_frozen(encoder_grads, zeros)
+            critic_grads = networks.with_encoder(critic_grads, {"params": {"encoder": masked}})
         critic_params, critic_opt_state = _apply(
             critic_opt, critic_grads, state.critic_opt_state, state.critic_params
         )
 
         # 2. actor step against the updated critics; α is a constant here.
         (actor_loss, logp), actor_grads = jax.value_and_grad(losses.actor_loss, has_aux=True)(
-            state.actor_params, prior, critic_params, alpha, batch.obs, actor_key
+            state.actor_params, prior, critic_params, alpha, batch.obs, actor_key, feature
         )
         actor_params, actor_opt_state = _apply(
             actor_opt, actor_grads, state.actor_opt_state, state.actor_params
         )
+        if shared:
+            actor_params = networks.with_encoder(actor_params, critic_params)
 
         # 3. temperature step in log space with log π detached.
         alpha_loss, alpha_grad = jax.value_and_grad(losses.alpha_loss)(state.log_alpha, logp)
         alpha_updates, alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state)
         log_alpha = optax.apply_updates(state.log_alpha, alpha_updates)
 
-        # Critic pretraining: actor, α and their Adam moments stay as they were.
-        frozen = state.num_updates < config.freeze_actor_updates
-
-        def keep_if_frozen(new: PyTree, old: PyTree) -> PyTree:
-            return jax.tree.map(lambda n, o: jnp.where(frozen, o, n), new, old)
-
         # 4. Polyak target update, every update (also while the actor is frozen).
         new_state = SACState(
             actor_params=keep_if_frozen(actor_params, state.actor_params),
             critic_params=critic_params,
             target_critic_params=optax.incremental_update(
-                critic_params, state.target_critic_params, config.tau
+                target_of(critic_params), state.target_critic_params, config.tau
             ),
             log_alpha=keep_if_frozen(log_alpha, state.log_alpha),
             actor_opt_state=keep_if_frozen(actor_opt_state, state.actor_opt_state),

@@ -10,6 +10,12 @@ With a ~ π(·|s) the tanh-Gaussian and u its pre-tanh sample (`asap_jax.agents.
 With `prior_kl`, log π is replaced everywhere by the log-ratio
 log N(u; μ, σ) − log N(u; μ_prior, σ_prior) to a frozen prior actor (the tanh terms cancel).
 
+With a shared-encoder architecture (`networks.shares_encoder`, DrQ-v2's update) the critics'
+encoder φ is the only one trained: z = φ(s) carries the critic gradient, z' = φ(s') is a
+constant, the target critics are heads on z', and the actor's heads read z and z' through a
+stop-gradient. The actor step reuses the z of the critic step (as DrQ-v2 does), so one update
+runs the encoder forward twice and backward once.
+
 Each loss is differentiable in its first argument and can be called on its own, e.g. to inspect
 a critic's TD error on a batch.
 """
@@ -31,17 +37,19 @@ class SACLosses(NamedTuple):
     """The losses of one SAC (see `make_losses`).
 
     Attributes:
-        sample: ``(actor_params, prior_params, obs (B, ...), key) -> (action (B, A), logp (B,))``,
-            a reparameterised action and its log π (or the log-ratio to the prior).
+        sample: ``(actor_params, prior_params, obs (B, ...), key, feature=None) -> (action (B,
+            A), logp (B,))``, a reparameterised action and its log π (or the log-ratio to the
+            prior); a shared feature (B, F) replaces the actor's own encoder.
         critic_loss: ``(critic_params, target_critic_params, actor_params, prior_params, alpha,
-            batch, key) -> (loss, (q (2, B), target (B,)))``.
-        actor_loss: ``(actor_params, prior_params, critic_params, alpha, obs, key) ->
-            (loss, logp (B,))``.
+            batch, key) -> (loss, (q (2, B), target (B,), feature))``; ``feature`` is the
+            detached shared feature of ``batch.obs`` (B, F), or None without a shared encoder.
+        actor_loss: ``(actor_params, prior_params, critic_params, alpha, obs, key,
+            feature=None) -> (loss, logp (B,))``; pass the critic loss's ``feature``.
         alpha_loss: ``(log_alpha, logp (B,)) -> loss``; ``logp`` is treated as a constant.
     """
 
     sample: Callable[..., tuple[jax.Array, jax.Array]]
-    critic_loss: Callable[..., tuple[jax.Array, tuple[jax.Array, jax.Array]]]
+    critic_loss: Callable[..., tuple[jax.Array, tuple[jax.Array, jax.Array, jax.Array | None]]]
     actor_loss: Callable[..., tuple[jax.Array, jax.Array]]
     alpha_loss: Callable[[jax.Array, jax.Array], jax.Array]
 
@@ -67,10 +75,21 @@ def make_losses(
         `SACLosses`.
     """
 
+    shared = networks.shares_encoder(actor.architecture)
+    if shared != networks.shares_encoder(critic.architecture):
+        raise ValueError(
+            f"actor architecture {actor.architecture!r} and critic architecture "
+            f"{critic.architecture!r} disagree on sharing an encoder"
+        )
+
     def sample(
-        actor_params: PyTree, prior_params: PyTree, obs: jax.Array, key: jax.Array
+        actor_params: PyTree,
+        prior_params: PyTree,
+        obs: jax.Array,
+        key: jax.Array,
+        feature: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
-        mu, log_std = actor.apply(actor_params, obs)
+        mu, log_std = actor.apply(actor_params, obs, feature)
         u = sample_pre_tanh(mu, log_std, key)
         if prior_kl:
             prior_mu, prior_log_std = jax.lax.stop_gradient(actor.apply(prior_params, obs))
@@ -80,6 +99,7 @@ def make_losses(
         return jnp.tanh(u), logp
 
     def soft_target(
+        critic_params: PyTree,
         target_critic_params: PyTree,
         actor_params: PyTree,
         prior_params: PyTree,
@@ -88,8 +108,15 @@ def make_losses(
         key: jax.Array,
     ) -> jax.Array:
         """y (B,) from the online actor's a' ~ π(·|s') and the target critics; no gradient."""
-        next_action, next_logp = sample(actor_params, prior_params, batch.next_obs, key)
-        next_q = critic.apply(target_critic_params, batch.next_obs, next_action)
+        if shared:
+            next_feature = jax.lax.stop_gradient(networks.encode(critic_params, batch.next_obs))
+            next_action, next_logp = sample(
+                actor_params, prior_params, batch.next_obs, key, next_feature
+            )
+            next_q = critic.apply(target_critic_params, None, next_action, next_feature)
+        else:
+            next_action, next_logp = sample(actor_params, prior_params, batch.next_obs, key)
+            next_q = critic.apply(target_critic_params, batch.next_obs, next_action)
         soft_next_v = jnp.min(next_q, axis=0) - alpha * next_logp
         target = batch.reward + gamma * (1.0 - batch.terminated) * soft_next_v
         return jax.lax.stop_gradient(target)
@@ -102,10 +129,18 @@ def make_losses(
         alpha: jax.Array,
         batch: Transition,
         key: jax.Array,
-    ) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
-        target = soft_target(target_critic_params, actor_params, prior_params, alpha, batch, key)
-        q = critic.apply(critic_params, batch.obs, batch.action)  # (2, B)
-        return jnp.sum(jnp.mean((q - target[None]) ** 2, axis=1)), (q, target)
+    ) -> tuple[jax.Array, tuple[jax.Array, jax.Array, jax.Array | None]]:
+        target = soft_target(
+            critic_params, target_critic_params, actor_params, prior_params, alpha, batch, key
+        )
+        if shared:
+            feature = networks.encode(critic_params, batch.obs)
+            q = critic.apply(critic_params, None, batch.action, feature)  # (2, B)
+            feature = jax.lax.stop_gradient(feature)
+        else:
+            feature = None
+            q = critic.apply(critic_params, batch.obs, batch.action)  # (2, B)
+        return jnp.sum(jnp.mean((q - target[None]) ** 2, axis=1)), (q, target, feature)
 
     def actor_loss(
         actor_params: PyTree,
@@ -114,9 +149,12 @@ def make_losses(
         alpha: jax.Array,
         obs: jax.Array,
         key: jax.Array,
+        feature: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
-        new_action, logp = sample(actor_params, prior_params, obs, key)
-        q_new = jnp.min(critic.apply(critic_params, obs, new_action), axis=0)
+        if shared and feature is None:
+            feature = jax.lax.stop_gradient(networks.encode(critic_params, obs))
+        new_action, logp = sample(actor_params, prior_params, obs, key, feature)
+        q_new = jnp.min(critic.apply(critic_params, obs, new_action, feature), axis=0)
         return jnp.mean(alpha * logp - q_new), logp
 
     def alpha_loss(log_alpha: jax.Array, logp: jax.Array) -> jax.Array:
