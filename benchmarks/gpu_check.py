@@ -6,7 +6,8 @@ compile:
 1. highway simulation steps/s at ``--num-envs`` (4,096) auto-resetting environments
    (vector observation, random actions, ``--steps``-step scans);
 2. full 200 × 200 × 5 BEV observations/s (``env.observe`` vmapped over ``--bev-batch`` states);
-3. SAC updates/s with the paper's ConvQAC on 200 × 200 × 5 uint8 observations, batch 128;
+3. SAC updates/s with the paper's ConvQAC on 200 × 200 × 5 uint8 observations, batch 128, and
+   with the shared ``patch`` encoder at 200 × 200 × 5 and 64 × 64 × 5;
 4. one training chunk of the ``paper`` preset (3 seeds, scene replay, ConvQAC): seconds,
    decisions/s and updates/s.
 
@@ -75,9 +76,9 @@ def bev(batch: int, size_px: int) -> dict:
     return {"compile_s": t.compile_s, "observations_per_s": batch / t.run_s_median}
 
 
-def sac_updates(batch: int, size_px: int) -> dict:
+def sac_updates(batch: int, size_px: int, architecture: str = "paper") -> dict:
     shape = (size_px, size_px, 5)
-    sac = make_sac(SACConfig(architecture="paper"), shape, jnp.uint8, 4)
+    sac = make_sac(SACConfig(architecture=architecture), shape, jnp.uint8, 4)
     state = sac.init(jax.random.PRNGKey(2))
     rng = np.random.default_rng(0)
     data = Transition(
@@ -144,11 +145,14 @@ def main(args: Args) -> dict:
     name = f"{device.platform}: {device.device_kind}"
     print(f"gpu_check on {name} ({len(jax.devices())} device(s))")
     small = args.small
+    sac_batch = 8 if small else args.batch_size
     results = {}
     parts = (
         ("simulator", lambda: simulator(64 if small else args.num_envs, args.steps)),
         ("bev", lambda: bev(8 if small else args.bev_batch, 32 if small else 200)),
-        ("sac_convqac", lambda: sac_updates(8 if small else args.batch_size, 32 if small else 200)),
+        ("sac_convqac", lambda: sac_updates(sac_batch, 32 if small else 200)),
+        ("sac_patch_200", lambda: sac_updates(sac_batch, 32 if small else 200, "patch")),
+        ("sac_patch_64", lambda: sac_updates(sac_batch, 16 if small else 64, "patch")),
         ("paper_chunk", lambda: paper_chunk(small)),
     )
     for part, measure in parts:

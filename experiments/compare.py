@@ -48,6 +48,7 @@ from experiments.suites import (
     Budget,
     BudgetName,
     Method,
+    ObservationName,
     SuiteName,
     budget,
     describe_budget,
@@ -196,6 +197,9 @@ class CompareCommand:
         budget: smoke: about 2 min per suite (tests); cpu: about 20 min per suite on 2 CPU
             cores (vector observation); paper: the paper preset (BEV, paper networks), for a
             GPU.
+        observation: what every method sees: vector, or bev (the 5-channel BEV with the same
+            image networks for all: under cpu the cpu-bev preset's 64 x 64 raster and shared
+            patch encoder); default: the budget's own (vector for smoke and cpu, bev for paper).
         out_dir: output folder: one subfolder per method, shared priors, curves.png,
             results.json, report.md.
         resume: continue the comparison in --out-dir: finished methods are skipped,
@@ -212,8 +216,14 @@ class CompareCommand:
 
     suite: SuiteName
     budget: BudgetName
+    observation: Annotated[
+        ObservationName | None, tyro.conf.arg(help_behavior_hint="(default: the budget's own)")
+    ] = None
     out_dir: Annotated[
-        str | None, tyro.conf.arg(help_behavior_hint="(default: runs/compare-<suite>-<budget>)")
+        str | None,
+        tyro.conf.arg(
+            help_behavior_hint="(default: runs/compare-<suite>-<budget>[-<observation>])"
+        ),
     ] = None
     resume: bool = False
     analysis: Annotated[str | None, tyro.conf.arg(help_behavior_hint="(default: none)")] = None
@@ -251,7 +261,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     args = parse_args(argv)
-    out_dir = Path(args.out_dir or f"runs/compare-{args.suite}-{args.budget}")
+    suffix = "" if args.observation is None else f"-{args.observation}"
+    out_dir = Path(args.out_dir or f"runs/compare-{args.suite}-{args.budget}{suffix}")
     analysis = None
     if args.analysis is not None:
         try:
@@ -260,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: cannot read --analysis: {err}", file=sys.stderr)
             return 2
     command = "python -m experiments.compare " + shlex.join(sys.argv[1:] if argv is None else argv)
-    b = budget(args.budget)
+    b = budget(args.budget, args.observation)
     if args.devices is not None:
         try:
             resolve_devices(args.devices)
@@ -268,7 +279,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --devices: {err}", file=sys.stderr)
             return 2
     print(
-        f"asap-jax compare: suite {args.suite}, budget {args.budget} on "
+        f"asap-jax compare: suite {args.suite}, budget {args.budget}, observation "
+        f"{b.pipeline.env.observation} on "
         f"{jax.default_backend()}, out dir {out_dir}"
     )
     try:

@@ -271,7 +271,8 @@ def preset(name: str) -> PipelineConfig:
     ``cpu-bev``: the ``cpu`` preset learning from the paper's observation on a CPU: the 5-channel
     BEV of the same 100 m × 100 m at 64 × 64 (1.5625 m/px), the ``patch`` networks (one
     space-to-depth encoder shared by actor and critics, critic gradient only), scene replay,
-    and the time limit as a truncation (the image does not show the remaining time).
+    and 20 of the 30 RL chunks (20k updates per seed) to stay within 90 minutes. The time limit
+    stays a terminal, as in the original, although the image does not show the remaining time.
     ``smoke``: seconds per stage, for tests and CI (tiny road, few vehicles, tiny budgets).
     """
     if name not in PRESETS:
@@ -325,11 +326,12 @@ def preset(name: str) -> PipelineConfig:
         if name == "cpu":
             return cpu
         bev = envs.BEVConfig(size_px=64, meters_per_px=100.0 / 64)
+        # A BEV update costs ~2x an MLP one: 20 of the 30 chunks keep the preset in 90 min.
         return cpu.replace(
             preset="cpu-bev",
-            # The BEV does not show the remaining time, so the time limit is a truncation.
-            env=dataclasses.replace(cpu.env, observation="bev", bev=bev, timeout_is_terminal=False),
+            env=dataclasses.replace(cpu.env, observation="bev", bev=bev),
             sac=SACConfig(architecture="patch"),
+            train=dataclasses.replace(cpu_train, num_chunks=20),
         )
     smoke_train = TrainConfig(
         num_chunks=2,

@@ -22,6 +22,7 @@ import dataclasses
 import typing
 from typing import Literal
 
+import envs
 from asap_jax.agents.ppo import PPOConfig
 from asap_jax.training import TrainConfig
 from envs import validation
@@ -30,6 +31,8 @@ from experiments.presets import PipelineConfig, preset
 
 BudgetName = Literal["smoke", "cpu", "paper"]
 BUDGETS: tuple[str, ...] = typing.get_args(BudgetName)
+ObservationName = Literal["vector", "bev"]
+OBSERVATIONS: tuple[str, ...] = typing.get_args(ObservationName)
 SuiteName = Literal["main", "skill_length", "priors"]
 
 
@@ -171,8 +174,15 @@ class Budget:
         return t.iterations_per_chunk * t.rollout_steps * t.num_envs * self.base_horizon
 
 
-def budget(name: str) -> Budget:
+def budget(name: str, observation: str | None = None) -> Budget:
     """The named comparison budget, derived from ``preset(name)``.
+
+    ``observation`` (``"vector"`` or ``"bev"``; None keeps the budget's own) sets what every
+    method sees. ``"bev"`` gives every method the 5-channel BEV of 100 m × 100 m and the same
+    image networks: under ``cpu`` the ``cpu-bev`` preset's 64 × 64 raster and ``patch``
+    encoder, under ``smoke`` a 16 × 16 raster and ``patch``, under
+    ``paper`` the paper's own BEV and ConvQAC. ``"vector"`` gives the vector observation and
+    the MLPs.
 
     ``smoke``: the smoke preset with 3 seeds (seconds per method, for tests).
     ``cpu``: the cpu preset (vector observation, 3-block road, 256×256 MLPs) with a shorter RL
@@ -213,8 +223,27 @@ def budget(name: str) -> Budget:
         pipeline = base.replace(num_seeds=3)
         # One 200 × 200 × 5 BEV is 200 kB: the prior sees 8192 of the ~50k windows (1.6 GB).
         latent = LatentSkillsConfig(horizon=base.horizon, prior_max_pairs=8192)
+    if observation is not None:
+        pipeline = _with_observation(pipeline, name, observation)
     ppo = PPOConfig(architecture=pipeline.sac.architecture, hidden_sizes=pipeline.sac.hidden_sizes)
     return Budget(name=name, pipeline=pipeline, ppo=ppo, latent=latent)
+
+
+def _with_observation(pipeline: PipelineConfig, name: str, observation: str) -> PipelineConfig:
+    """``pipeline`` with every learner seeing ``observation`` (see ``budget``)."""
+    validation.check_choice("budget", "observation", observation, OBSERVATIONS)
+    if observation == pipeline.env.observation:
+        return pipeline
+    if observation == "vector":
+        env = pipeline.env.replace(observation="vector")
+        return pipeline.replace(env=env, sac=dataclasses.replace(pipeline.sac, architecture="mlp"))
+    if name == "cpu":
+        bev = preset("cpu-bev")
+        return pipeline.replace(env=bev.env, sac=bev.sac)
+    size = 16 if name == "smoke" else pipeline.env.bev.size_px
+    raster = envs.BEVConfig(size_px=size, meters_per_px=100.0 / size)
+    env = pipeline.env.replace(observation="bev", bev=raster)
+    return pipeline.replace(env=env, sac=dataclasses.replace(pipeline.sac, architecture="patch"))
 
 
 def method_horizon(b: Budget, method: Method) -> int:

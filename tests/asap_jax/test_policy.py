@@ -29,6 +29,7 @@ def _random_actor(sac, seed=0):
     [
         (SACConfig(hidden_sizes=(8,)), (3,), jnp.float32),
         (SACConfig(architecture="light"), (16, 16, 2), jnp.uint8),
+        (SACConfig(architecture="patch"), (16, 16, 2), jnp.uint8),  # with its encoder copy
     ],
 )
 def test_a_saved_policy_acts_exactly_as_the_actor_it_was_saved_from(

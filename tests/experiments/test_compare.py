@@ -91,6 +91,24 @@ def test_the_command_line_keeps_its_flags():
     assert args.resume and not args.progress and args.analysis is None
     args = compare.parse_args(["--suite", "main", "--budget", "smoke", "--analysis", "a.md"])
     assert args.analysis == "a.md" and not args.resume and args.progress
+    assert args.observation is None
+    args = compare.parse_args(["--suite", "main", "--budget", "cpu", "--observation", "bev"])
+    assert args.observation == "bev"
+
+
+def test_observation_gives_every_method_the_same_input_and_networks():
+    cpu = suites.budget("cpu", "bev")
+    assert cpu.pipeline.env == preset("cpu-bev").env and cpu.pipeline.stores_scenes
+    assert cpu.pipeline.sac.architecture == cpu.ppo.architecture == "patch"
+    assert cpu.pipeline.train == suites.budget("cpu").pipeline.train  # the same budget
+    smoke = suites.budget("smoke", "bev").pipeline
+    assert smoke.env.observation == "bev" and smoke.env.bev.range_m == pytest.approx(100.0)
+    assert smoke.sac.architecture == "patch"
+    paper = suites.budget("paper", "vector")
+    assert paper.pipeline.env.observation == "vector" and paper.ppo.architecture == "mlp"
+    assert suites.budget("paper", "bev") == suites.budget("paper")
+    with pytest.raises(ValueError, match=r"observation must be one of 'vector', 'bev', got 'rgb'"):
+        suites.budget("cpu", "rgb")
 
 
 @pytest.mark.parametrize("name", suites.BUDGETS)

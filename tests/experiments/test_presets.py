@@ -71,13 +71,25 @@ def test_resolve_shares_num_envs_between_the_collecting_stages():
         resolve(cfg, num_envs=0)
 
 
-def test_resolve_gives_a_bev_the_light_cnn_instead_of_the_mlp():
+def test_resolve_gives_a_bev_the_shared_patch_encoder_instead_of_the_mlp():
     cfg = preset("smoke")
     bev = cfg.replace(env=cfg.env.replace(observation="bev"))
-    assert resolve(bev).sac.architecture == "light"
+    assert resolve(bev).sac.architecture == "patch"
     assert resolve(cfg).sac.architecture == "mlp"
     paper = bev.replace(sac=dataclasses.replace(bev.sac, architecture="paper"))
     assert resolve(paper).sac.architecture == "paper"
+
+
+def test_cpu_bev_preset_is_the_cpu_preset_seen_through_a_small_bev():
+    cpu, bev = preset("cpu"), preset("cpu-bev")
+    assert bev.env.observation == "bev" and bev.stores_scenes
+    assert bev.env.bev.size_px == 64
+    assert bev.env.bev.range_m == pytest.approx(preset("paper").env.bev.range_m)  # 100 m
+    assert bev.sac.architecture == "patch"
+    assert bev.train == dataclasses.replace(cpu.train, num_chunks=20)
+    assert bev.critic_train == cpu.critic_train
+    assert bev.demo_episodes == cpu.demo_episodes and bev.num_seeds == cpu.num_seeds
+    assert bev.env.replace(observation="vector", bev=cpu.env.bev) == cpu.env
 
 
 # ------------------------------------------------------------------------ the command line
@@ -146,7 +158,7 @@ def test_the_flags_of_earlier_versions_still_work():
         critic_train=dataclasses.replace(smoke.critic_train, num_envs=3),
         eval_episodes=6,
         env=smoke.env.replace(observation="bev", bev=envs.BEVConfig(size_px=64)),
-        sac=dataclasses.replace(smoke.sac, architecture="light"),
+        sac=dataclasses.replace(smoke.sac, architecture="patch"),
     )
 
 

@@ -122,3 +122,20 @@ def test_rollout_not_divisible_by_minibatch_is_an_error():
 def test_bad_ppo_config_values_are_rejected(field, value):
     with pytest.raises(ValueError, match=field):
         PPOConfig(**{field: value})
+
+
+def test_ppo_learns_from_images_with_the_patch_networks():
+    config = PPOConfig(architecture="patch", minibatch_size=8, num_epochs=1)
+    ppo = make_ppo(config, (16, 16, 5), jnp.uint8, 2)
+    state = fast_jit(ppo.init)(jax.random.key(0))
+    assert {"actor", "value"} <= set(state.params)
+    for net in ("actor", "value"):  # PPO's two networks each own an encoder
+        assert "encoder" in state.params[net]["params"]
+    obs = jax.random.randint(jax.random.key(1), (16, 16, 16, 5), 0, 256).astype(jnp.uint8)
+    _, raw, logp, value = jax.jit(ppo.sample)(state.params, obs, jax.random.key(2))
+    adv = jax.random.normal(jax.random.key(3), (16,))
+    batch = PPOBatch(obs, raw, logp, value, adv, value + adv)
+    new_state, metrics = jax.jit(ppo.update)(state, batch, jax.random.key(4))
+    assert all(np.isfinite(float(v)) for v in jax.tree.leaves(metrics))
+    moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), new_state.params, state.params)
+    assert any(jax.tree.leaves(moved["value"]["params"]["encoder"]))
