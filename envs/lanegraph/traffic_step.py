@@ -174,12 +174,19 @@ def _path_clusters(tables, m, path_lanes, path_offsets):
     )
 
 
-def _junctions(
-    c, params, bank, tables, m, state, scene, paths, lead_gap, ego, ego_ent, ids, lc_need
-):
-    """Grants and stops of the yield rule: (new ``granted``, stop distance or FAR_M) per vehicle."""
+def _holds(c, tables, m, state, paths, ids):
+    """Next clusters and the holds on them, before this step's requests.
+
+    Returns:
+        ``(nxt, stop_dist, entered, granted, held_chain, member_rear, least_rear)``: per
+        vehicle the next cluster on its path (−1 if none), the distance from its front to
+        ``stop_margin_m`` before it (FAR_M if none), whether its front is inside it, its grant
+        after releases (−1 if none), the clusters it holds (N, Jc) (−1 padding) and its rear in
+        each one's lane coordinates (N, Jc), m (FAR_M where not on its path); per cluster
+        (C + 1,) the least rear of its holders, m (FAR_M if unheld; the last entry is scratch).
+    """
     num_c = tables.cluster_class.shape[1]
-    valid, s, v, length, dest = state.valid, state.s, state.speed, state.length, state.dest
+    valid, s, length, dest = state.valid, state.s, state.length, state.dest
     front, rear = s + 0.5 * length, s - 0.5 * length
     path_lanes, path_off = paths
     lo, hi, cid = _path_clusters(tables, m, path_lanes, path_off)
@@ -214,6 +221,77 @@ def _junctions(
         .at[jnp.where(held_chain >= 0, held_chain, num_c)]
         .min(member_rear)
     )
+    return nxt, stop_dist, entered, granted, held_chain, member_rear, least_rear
+
+
+def _route_path(bank, m, state):
+    """Each vehicle's path lanes [previous, own, next, the one after] (N, 4) (−1 where none)
+    and where each starts relative to the own lane's start (N, 4), m."""
+    valid, dest = state.valid, state.dest
+    lane = jnp.maximum(state.lane, 0)
+    lane_len = bank.lane_len[m, lane]
+    n1 = jnp.where(valid, bank.route_next[m, dest, lane], -1)
+    n2 = jnp.where(n1 >= 0, bank.route_next[m, dest, jnp.maximum(n1, 0)], -1)
+    len_n1 = jnp.where(n1 >= 0, bank.lane_len[m, jnp.maximum(n1, 0)], 0.0)
+    prev = jnp.where(valid, state.prev_lane, -1)
+    len_prev = jnp.where(prev >= 0, bank.lane_len[m, jnp.maximum(prev, 0)], 0.0)
+    path_lanes = jnp.stack([prev, jnp.where(valid, lane, -1), n1, n2], axis=1)
+    path_off = jnp.stack([-len_prev, jnp.zeros_like(lane_len), lane_len, lane_len + len_n1], axis=1)
+    return path_lanes, path_off
+
+
+class JunctionView(NamedTuple):
+    """What the yield rule knows of the traffic at the start of a step (``junction_view``).
+
+    Attributes:
+        next_cluster: (N,) int32 next cluster on each vehicle's path (−1 if none).
+        stop_dist: (N,) distance from the front to ``stop_margin_m`` before it, m (FAR_M if
+            none).
+        entered: (N,) bool, the front is inside the next cluster.
+        granted: (N,) int32 the cluster whose chain the vehicle holds (−1 if none).
+        held_chain: (N, Jc) int32 the clusters each vehicle holds (−1 padding).
+        member_rear: (N, Jc) its rear in each held cluster's lane coordinates, m (FAR_M where
+            that lane is not on its path).
+        least_rear: (C,) least rear of each cluster's holders in the cluster lane's
+            coordinates, m (FAR_M if unheld): a cluster whose foe's ``cluster_foe_out`` is
+            above it is blocked.
+    """
+
+    next_cluster: jax.Array
+    stop_dist: jax.Array
+    entered: jax.Array
+    granted: jax.Array
+    held_chain: jax.Array
+    member_rear: jax.Array
+    least_rear: jax.Array
+
+
+def junction_view(
+    state: GraphTraffic,
+    bank: Any,
+    tables: TrafficTables,
+    map_id: jax.typing.ArrayLike,
+    *,
+    config: GraphTrafficConfig = GraphTrafficConfig(),
+) -> JunctionView:
+    """The traffic's next clusters and holds, as ``step_graph_traffic`` sees them (one env).
+
+    A driver outside the traffic (the ego's expert) reads it to yield as the traffic does.
+    """
+    ids = jnp.arange(state.s.shape[0], dtype=jnp.int32)
+    paths = _route_path(bank, map_id, state)
+    *held, least_rear = _holds(config, tables, map_id, state, paths, ids)
+    return JunctionView(*held, least_rear[:-1])
+
+
+def _junctions(
+    c, params, bank, tables, m, state, scene, paths, lead_gap, ego, ego_ent, ids, lc_need
+):
+    """Grants and stops of the yield rule: (new ``granted``, stop distance or FAR_M) per vehicle."""
+    num_c = tables.cluster_class.shape[1]
+    valid, v, length, dest = state.valid, state.speed, state.length, state.dest
+    nxt, stop_dist, entered, granted, _, _, least_rear = _holds(c, tables, m, state, paths, ids)
+    holding = granted >= 0
     if ego is not None:
         e_lane, e_s, e_ok = ego_ent
         spans = tables.lane_cluster[m, jnp.maximum(e_lane, 0)]  # (EGO_LANES, Kc, 2)
@@ -321,7 +399,6 @@ def step_graph_traffic(
     n2 = jnp.where(n1 >= 0, bank.route_next[m, dest, jnp.maximum(n1, 0)], -1)
     len_n1 = jnp.where(n1 >= 0, bank.lane_len[m, jnp.maximum(n1, 0)], 0.0)
     prev = jnp.where(valid, state.prev_lane, -1)
-    len_prev = jnp.where(prev >= 0, bank.lane_len[m, jnp.maximum(prev, 0)], 0.0)
     front, rear = s + half, s - half
 
     # 1. Entries: own lane, the lane being left during a change, the ego.
@@ -399,8 +476,6 @@ def step_graph_traffic(
     stops = []
     granted = state.granted
     if c.junction_rule == "yield":
-        path_lanes = jnp.stack([prev, jnp.where(valid, lane, -1), n1, n2], axis=1)
-        path_off = jnp.stack([-len_prev, jnp.zeros_like(s), lane_len, lane_len + len_n1], axis=1)
         granted, wait = _junctions(
             c,
             params,
@@ -409,7 +484,7 @@ def step_graph_traffic(
             m,
             state,
             scene,
-            (path_lanes, path_off),
+            _route_path(bank, m, state),
             nearest,
             ego,
             ego_ent,

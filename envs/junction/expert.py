@@ -1,0 +1,543 @@
+"""A rule-based expert driver for the roundabout and intersection, in control space.
+
+The expert drives its route on the lane graph. It keeps a **target lane** (its only memory,
+carried by the caller as on the highway) and follows the target lane's route chain (the lane,
+then ``route_next`` of destination class 0, twice) with pure pursuit. Its speed is the minimum
+of IDM against three things:
+
+* **the vehicle ahead on its path**: every traffic vehicle whose body reaches into the ego's
+  corridor (half the ego's width plus the vehicle's half extent across the path plus
+  ``corridor_margin_m``) along the next ``scan_m`` of the target chain (and of the current lane
+  while changing), merging and crossing vehicles included; the nearest is the leader, with its
+  speed along the path;
+* **curves**: on an arc of radius r the speed is capped at √(a_lat · r), approached with
+  ``decel_comfort`` (the fastest speed from which the ego can still slow to every cap ahead);
+* **junctions**: the traffic's yield rule (``envs.lanegraph.traffic_step``, read through
+  ``junction_view``). Before the next merge or crossing cluster of its chain the ego waits
+  ``stop_margin_m`` short of it while a foe of the cluster chain it would enter is held by a
+  vehicle that has not passed the shared zones, or while a vehicle asks for a foe and reaches it
+  less than ``clear_gap_s`` after the ego would — except that on the ring (priority class 0) the
+  ego does not wait for entering vehicles (class 1) standing at their line, as the traffic's
+  rule lets the ring go first. Once its body covers a cluster, the traffic treats it as a holder
+  and stops for it.
+
+**Lane changes** pass slow traffic, MOBIL-like: on a settled ego, to a neighbour lane across a
+broken line that still leads to the destination without another change (``route_lc`` 0), when
+IDM behind that lane's leader gains ``change_gain`` over the current lane, the gaps on it are
+safe (``safe_gap_ahead_m``; ``safe_gap_behind_m`` plus ``safe_time_behind_s`` times the
+follower's closing speed) and no cluster lies within ``change_room_m`` on either lane. A lane
+whose route needs a change (``route_lc`` ≠ 0) is left in that direction as soon as the gaps are
+safe, and the ego stops short of its end until then.
+
+``expert_action`` is a pure function of one scene and the target lane (vmap for many).
+Random action perturbations (``noise_std``) give demonstrations their diversity, as on the
+highway.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from envs import validation
+from envs.junction import route as route_lib
+from envs.lanegraph.geometry import LANE_ARC, LINE_BROKEN, pose_xp, project_xp, wrap_to_pi
+from envs.lanegraph.traffic_step import junction_view
+from envs.neighbours import FAR_M
+from envs.traffic import idm_acceleration
+
+__all__ = [
+    "ExpertInfo",
+    "ExpertMemory",
+    "JunctionExpertConfig",
+    "expert_action",
+    "expert_step",
+    "initial_memory",
+]
+
+SAMPLE_SPACING_M = 0.5  # path samples of the leader and curve scans, m
+CHAIN_LANES = 3  # the target lane and the next two route lanes
+
+
+@dataclasses.dataclass(frozen=True)
+class JunctionExpertConfig:
+    """Settings of the junction expert (SI units).
+
+    Attributes:
+        desired_speed: IDM desired speed on straight road, m/s.
+        lateral_accel_max: curve speed cap √(a · r), m/s².
+        accel_max, decel_comfort, min_gap, time_headway, delta: the expert's IDM.
+        preview_time_s: the lane's heading and curvature are read this far ahead (times the
+            speed), s.
+        lateral_gain: desired heading per metre of lateral error to the target lane (rad/m).
+        max_heading_rad: largest heading relative to the lane while approaching its centre.
+        heading_gain: steering angle per radian of heading error.
+        corridor_margin_m: lateral margin of the corridor a vehicle must reach into to be on
+            the ego's path, m.
+        scan_m: path length ahead searched for leaders and curves, m.
+        request_m: distance before a cluster from which the ego yields, m.
+        stop_margin_m: the ego stops this far before a cluster it waits for, m.
+        clear_gap_s: a vehicle asking for a foe cluster is waited for when it arrives there
+            less than this after the ego would, s.
+        conflict_dt_s, conflict_steps: the ego's and the committed holders' paths are
+            predicted at this spacing (s) over this many instants.
+        conflict_margin_m: a committed holder predicted closer than this to the ego's path
+            (between the circles covering the two bodies) is waited for, m.
+        commit_margin_m: a holder nearer its cluster than its comfortable stopping distance
+            plus this is committed and waited for; one farther away stops for the ego, m.
+        patience_s: after standing this long before a cluster the ego waits for holders only
+            (the traffic then stops for it once it covers the cluster), s.
+        change_gain: IDM acceleration a lane change must gain, m/s².
+        change_room_m: no lane change with a cluster or the lane's end this close ahead, m.
+        safe_gap_ahead_m, safe_gap_behind_m: bumper gaps needed on the target lane, m.
+        safe_time_behind_s: extra gap behind per m/s of the follower's closing speed, s.
+        noise_std: standard deviation of the Gaussian perturbation of both action components.
+    """
+
+    desired_speed: float = 9.0
+    lateral_accel_max: float = 2.5
+    accel_max: float = 2.0
+    decel_comfort: float = 3.0
+    min_gap: float = 3.0
+    time_headway: float = 1.0
+    delta: float = 4.0
+    preview_time_s: float = 0.3
+    lateral_gain: float = 0.3
+    max_heading_rad: float = 0.25
+    heading_gain: float = 1.5
+    corridor_margin_m: float = 0.4
+    scan_m: float = 40.0
+    request_m: float = 30.0
+    stop_margin_m: float = 1.5
+    clear_gap_s: float = 2.0
+    conflict_dt_s: float = 0.5
+    conflict_steps: int = 17
+    conflict_margin_m: float = 1.5
+    commit_margin_m: float = 3.0
+    patience_s: float = 5.0
+    change_gain: float = 0.3
+    change_room_m: float = 25.0
+    safe_gap_ahead_m: float = 6.0
+    safe_gap_behind_m: float = 5.0
+    safe_time_behind_s: float = 1.5
+    noise_std: float = 0.1
+
+    def __post_init__(self):
+        units = dict.fromkeys(("desired_speed", "traffic_speed"), "m/s")
+        units.update(
+            dict.fromkeys(
+                ("lateral_accel_max", "accel_max", "decel_comfort", "change_gain"), "m/s²"
+            )
+        )
+        units.update(
+            dict.fromkeys(("time_headway", "lookahead_time_s", "change_time_s", "clear_gap_s"), "s")
+        )
+        units.update(safe_time_behind_s="s", lateral_gain="rad/m", max_heading_rad="rad")
+        units["heading_gain"] = "rad/rad"
+        zero_ok = ("noise_std", "corridor_margin_m", "preview_time_s", "clear_gap_s")
+        zero_ok += ("change_gain", "safe_time_behind_s", "clear_margin_s")
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            unit = units.get(f.name, "m")
+            if f.name in zero_ok:
+                validation.check_number("JunctionExpertConfig", f.name, value, lo=0.0, unit=unit)
+            else:
+                validation.check_number(
+                    "JunctionExpertConfig", f.name, value, lo=0.0, lo_open=True, unit=unit
+                )
+
+
+def _idm(expert: JunctionExpertConfig, v, desired, gap, dv):
+    return idm_acceleration(
+        v,
+        desired,
+        gap,
+        dv,
+        accel_max=expert.accel_max,
+        decel_comfort=expert.decel_comfort,
+        min_gap=expert.min_gap,
+        time_headway=expert.time_headway,
+        delta=expert.delta,
+    )
+
+
+def _chain(bank, m, lane):
+    """The route chain from ``lane``: lanes (3,) (−1 past the route's end) and their starts (3,)
+    in m from ``lane``'s start."""
+    lanes = [lane]
+    for _ in range(CHAIN_LANES - 1):
+        prev = lanes[-1]
+        lanes.append(jnp.where(prev >= 0, bank.route_next[m, 0, jnp.maximum(prev, 0)], -1))
+    lanes = jnp.stack(lanes).astype(jnp.int32)
+    length = jnp.where(lanes >= 0, bank.lane_len[m, jnp.maximum(lanes, 0)], 0.0)
+    starts = jnp.concatenate([jnp.zeros(1), jnp.cumsum(length)[:-1]])
+    return lanes, starts
+
+
+def _chain_pose(bank, m, lanes, starts, u):
+    """World points (W, 2), headings (W,), curve radii (W,) (FAR_M on straights) and signed
+    curvatures (W,) (1/m, positive to the left) at arc lengths ``u`` (W,) along the chain; past
+    its last lane the last lane is extrapolated."""
+    last = jnp.sum(lanes >= 0) - 1
+    k = jnp.minimum(jnp.sum(u[:, None] >= starts[None, 1:], axis=1), last)
+    lane = jnp.maximum(lanes[k], 0)
+    kind, geom = bank.lane_kind[m, lane], bank.lane_geom[m, lane]
+    xy, heading = pose_xp(jnp, kind, geom, u - starts[k], jnp.zeros_like(u))
+    arc = kind == LANE_ARC
+    radius = jnp.where(arc, geom[:, 2], FAR_M)
+    curvature = jnp.where(arc, geom[:, 4] / jnp.where(arc, geom[:, 2], 1.0), 0.0)
+    return xy, heading, radius, curvature
+
+
+def _corridor_gap(c, expert, traffic, pts, heading, u, s_ego):
+    """Bumper gap (m) to the nearest vehicle reaching into the corridor along ``pts`` (W, 2)
+    ahead of ``s_ego``, and that vehicle's speed along the path (m/s)."""
+    d2 = (traffic.x[:, None] - pts[None, :, 0]) ** 2 + (traffic.y[:, None] - pts[None, :, 1]) ** 2
+    j = jnp.argmin(d2, axis=1)
+    lateral = jnp.sqrt(jnp.take_along_axis(d2, j[:, None], axis=1)[:, 0])
+    rel = traffic.heading - heading[j]
+    across = 0.5 * (traffic.length * jnp.abs(jnp.sin(rel)) + traffic.width * jnp.abs(jnp.cos(rel)))
+    along = u[j] - s_ego
+    on = (
+        traffic.valid
+        & (lateral < 0.5 * c.ego_width_m + across + expert.corridor_margin_m)
+        & (along > 0.0)
+    )
+    half = 0.5 * (
+        c.ego_length_m
+        + traffic.length * jnp.abs(jnp.cos(rel))
+        + traffic.width * jnp.abs(jnp.sin(rel))
+    )
+    gap = jnp.where(on, along - half, FAR_M)
+    i = jnp.argmin(gap)
+    return gap[i], jnp.maximum(traffic.speed[i] * jnp.cos(rel[i]), 0.0)
+
+
+def _lane_gaps(c, traffic, lane, s_ego):
+    """Bumper gaps (m) ahead and behind ``s_ego`` on ``lane`` and the speeds of those vehicles."""
+    on = traffic.valid & (traffic.lane == lane) & (lane >= 0)
+    ds = traffic.s - s_ego
+    half = 0.5 * (traffic.length + c.ego_length_m)
+    ahead = jnp.where(on & (ds >= 0), ds - half, FAR_M)
+    behind = jnp.where(on & (ds < 0), -ds - half, FAR_M)
+    i, j = jnp.argmin(ahead), jnp.argmin(behind)
+    return ahead[i], traffic.speed[i], behind[j], traffic.speed[j]
+
+
+def _clusters_ahead(tables, m, lanes, starts, front, rear):
+    """The next cluster on the chain and where the clusters of its cluster chain lie on the
+    ego's path.
+
+    Returns:
+        ``(id or −1, start, entered, member_lo, member_hi)``: the next cluster, where it starts
+        (m along the chain), whether the front is in it, and for each member of its cluster
+        chain (``chain_member``, (Jc,)) where it starts and ends on the path (FAR_M if not on
+        the path).
+    """
+    safe = jnp.maximum(lanes, 0)
+    spans = tables.lane_cluster[m, safe]  # (3, Kc, 2)
+    ids = jnp.where((lanes >= 0)[:, None], tables.lane_cluster_id[m, safe], -1)
+    lo = (spans[..., 0] + starts[:, None]).ravel()
+    hi = (spans[..., 1] + starts[:, None]).ravel()
+    ids = ids.ravel()
+    relevant = (ids >= 0) & (hi > rear)
+    k = jnp.argmin(jnp.where(relevant, lo, FAR_M))
+    has = jnp.any(relevant)
+    nxt = jnp.where(has, ids[k], -1)
+    chain = jnp.where(has, tables.chain_member[m, 0, jnp.maximum(nxt, 0)], -1)  # (Jc,)
+    match = relevant[None] & (ids[None] == chain[:, None]) & (chain[:, None] >= 0)
+    member_lo = jnp.min(jnp.where(match, lo[None], FAR_M), axis=1)
+    member_hi = jnp.where(
+        jnp.any(match, axis=1), jnp.max(jnp.where(match, hi[None], 0.0), axis=1), FAR_M
+    )
+    start = jnp.where(has, lo[k], FAR_M)
+    return nxt, start, has & (lo[k] < front), member_lo, member_hi
+
+
+def _travel_time(v0, distance, accel, v_max):
+    """Time (s) to cover ``distance`` m from speed ``v0`` accelerating at ``accel`` up to
+    ``v_max`` (m/s, m/s²)."""
+    v0 = jnp.minimum(v0, v_max)
+    d_acc = (v_max**2 - v0**2) / (2.0 * accel)
+    t_acc = (jnp.sqrt(v0**2 + 2.0 * accel * jnp.maximum(distance, 0.0)) - v0) / accel
+    t_cruise = (v_max - v0) / accel + (distance - d_acc) / v_max
+    return jnp.where(distance <= d_acc, t_acc, t_cruise)
+
+
+def _cluster_start(tables, m, cluster):
+    """Where each cluster (any shape) starts on its own lane, m."""
+    lane = jnp.maximum(tables.cluster_lane[m, jnp.maximum(cluster, 0)], 0)
+    spans = tables.lane_cluster[m, lane]  # (..., Kc, 2)
+    hit = tables.lane_cluster_id[m, lane] == cluster[..., None]
+    return jnp.sum(jnp.where(hit, spans[..., 0], 0.0), axis=-1)
+
+
+def _circles(xy, heading, length, width):
+    """Three circle centres (..., 3, 2) along a body's axis and their radius (...): the body
+    of ``length`` × ``width`` m lies inside them."""
+    offset = 0.5 * jnp.maximum(length - width, 0.0)
+    axis = jnp.stack([jnp.cos(heading), jnp.sin(heading)], axis=-1)
+    steps = jnp.asarray([-1.0, 0.0, 1.0])
+    centres = xy[..., None, :] + steps[:, None] * (offset[..., None, None] * axis[..., None, :])
+    radius = jnp.sqrt((0.5 * width) ** 2 + (offset / 2.0) ** 2)
+    return centres, radius
+
+
+def _holder_conflict(env, expert, state, view, foes, ego_path, times):
+    """Whether a committed holder of a foe cluster comes within ``conflict_margin_m`` of the
+    ego along their predicted paths: the ego's ``ego_path`` (xy (T, 2), heading (T,)) at
+    ``times`` (T,) s, each holder at its speed along its own route lanes."""
+    c, bank, m, traffic = env.config, env.bank, state.map_id, state.traffic
+    braking = traffic.speed**2 / (2.0 * expert.decel_comfort) + expert.commit_margin_m
+    committed = view.entered | (view.stop_dist < braking)
+    holds = jnp.any(
+        (view.held_chain[:, :, None, None] == foes[None, None]) & (foes[None, None] >= 0),
+        axis=(1, 2, 3),
+    )
+    relevant = traffic.valid & committed & holds  # (N,)
+
+    def predict(lane, s, d, dest):
+        lanes = [lane]
+        for _ in range(CHAIN_LANES - 1):
+            prev = lanes[-1]
+            lanes.append(jnp.where(prev >= 0, bank.route_next[m, dest, jnp.maximum(prev, 0)], -1))
+        lanes = jnp.stack(lanes).astype(jnp.int32)
+        length = jnp.where(lanes >= 0, bank.lane_len[m, jnp.maximum(lanes, 0)], 0.0)
+        starts = jnp.concatenate([jnp.zeros(1), jnp.cumsum(length)[:-1]])
+        return lanes, starts
+
+    lanes, starts = jax.vmap(predict)(
+        jnp.maximum(traffic.lane, 0), traffic.s, traffic.d, traffic.dest
+    )  # (N, 3)
+    u = traffic.s[:, None] + traffic.speed[:, None] * times[None]  # (N, T)
+    pts, heading, _, _ = jax.vmap(lambda ln, st, uu: _chain_pose(bank, m, ln, st, uu))(
+        lanes, starts, u
+    )
+    h_c, h_r = _circles(pts, heading, traffic.length[:, None], traffic.width[:, None])
+    e_len = jnp.asarray(c.ego_length_m, jnp.float32)
+    e_c, e_r = _circles(ego_path[0], ego_path[1], e_len, jnp.asarray(c.ego_width_m, jnp.float32))
+    # (N, T, 3, 3) circle-pair distances.
+    d = jnp.linalg.norm(h_c[:, :, :, None, :] - e_c[None, :, None, :, :], axis=-1)
+    close = d < h_r[:, :, None, None] + e_r + expert.conflict_margin_m
+    return jnp.any(relevant[:, None, None, None] & close)
+
+
+def _must_wait(env, expert, state, nxt, t_in, ego_path, times, impatient):
+    """Whether the ego waits before cluster ``nxt``, which it reaches in ``t_in`` s, driving
+    ``ego_path`` (see ``_holder_conflict``); an ``impatient`` ego waits for committed holders
+    only."""
+    m, traffic, tables = state.map_id, state.traffic, env.tables
+    view = junction_view(traffic, env.bank, tables, m, config=env.traffic_config)
+    chain = jnp.where(nxt >= 0, tables.chain_member[m, 0, jnp.maximum(nxt, 0)], -1)  # (Jc,)
+    foes = jnp.where((chain >= 0)[:, None], tables.cluster_foe[m, jnp.maximum(chain, 0)], -1)
+    # Committed holders (inside their cluster, or too close to stop comfortably) go on; the
+    # others stop for the ego once it covers its cluster.
+    held = _holder_conflict(env, expert, state, view, foes, ego_path, times)
+    # Courtesy: wait for a vehicle asking for a foe that arrives first (the ring goes first).
+    asks_foe = jnp.any(
+        (view.next_cluster[:, None, None] == foes[None]) & (foes[None] >= 0), axis=(1, 2)
+    )
+    asking = traffic.valid & asks_foe & (view.granted < 0) & (view.stop_dist < FAR_M)
+    t_other = jnp.maximum(view.stop_dist, 0.0) / jnp.maximum(traffic.speed, 1.0)
+    ring = tables.cluster_class[m, jnp.maximum(nxt, 0)] == 0
+    other_class = tables.cluster_class[m, jnp.maximum(view.next_cluster, 0)]
+    defer = ring & (other_class == 1)
+    first = asking & ~defer & (t_other < t_in + expert.clear_gap_s) & ~impatient
+    return (nxt >= 0) & (held | jnp.any(first))
+
+
+def _change_lane(env, expert, state, lane, s, d, accel_here, near_cluster):
+    """The lane to change to (``lane`` to stay) and whether the lane's route needs a change."""
+    c, bank, m, ego, traffic = env.config, env.bank, state.map_id, state.ego, state.traffic
+    safe_lane = jnp.maximum(lane, 0)
+    need = bank.route_lc[m, 0, safe_lane].astype(jnp.int32)  # −1 left, +1 right, 0 none
+    settled = (jnp.abs(d) < 0.4) & (lane >= 0)
+    room = bank.lane_len[m, safe_lane] - s
+    xy = jnp.stack([ego.x, ego.y])
+    best, best_gain = lane, jnp.asarray(expert.change_gain)
+    for direction, neighbour, side in ((-1, bank.lane_left, 0), (1, bank.lane_right, 1)):
+        cand = jnp.where(lane >= 0, neighbour[m, safe_lane], -1)
+        safe_cand = jnp.maximum(cand, 0)
+        broken = bank.lane_lines[m, safe_lane, side] == LINE_BROKEN
+        routed = (bank.route_next[m, 0, safe_cand] >= 0) | (
+            bank.lane_road[m, safe_cand] == bank.dest_road[m, 0]
+        )
+        no_more = bank.route_lc[m, 0, safe_cand] == 0
+        # Optional changes keep off the road's edge lanes (their curbs are tight in the bends).
+        inner = (bank.lane_lines[m, safe_cand, 0] == LINE_BROKEN) & (
+            bank.lane_lines[m, safe_cand, 1] == LINE_BROKEN
+        )
+        s_c, _ = project_xp(jnp, bank.lane_kind[m, safe_cand], bank.lane_geom[m, safe_cand], xy)
+        ahead, v_ahead, behind, v_behind = _lane_gaps(c, traffic, cand, s_c)
+        safe = (ahead > expert.safe_gap_ahead_m) & (
+            behind > expert.safe_gap_behind_m + expert.safe_time_behind_s * (v_behind - ego.speed)
+        )
+        accel_there = _idm(expert, ego.speed, expert.desired_speed, ahead, ego.speed - v_ahead)
+        gain = accel_there - accel_here
+        mandatory = need == direction
+        optional = (need == 0) & no_more & inner & (gain > best_gain) & ~near_cluster
+        ok = (cand >= 0) & broken & routed & settled & safe & (room > 0.5 * expert.change_room_m)
+        take = ok & (mandatory | optional)
+        best = jnp.where(take, cand, best)
+        best_gain = jnp.where(take, jnp.where(mandatory, FAR_M, gain), best_gain)
+    return best.astype(jnp.int32), need != 0
+
+
+class ExpertMemory(NamedTuple):
+    """What the expert carries from one step to the next (each a scalar).
+
+    Attributes:
+        target_lane: int32 lane it drives in or changes into (−1: the ego's current lane).
+        waited_s: how long it has stood waiting before the current cluster, s.
+    """
+
+    target_lane: jax.Array
+    waited_s: jax.Array
+
+
+def initial_memory() -> ExpertMemory:
+    """The memory at the start of an episode."""
+    return ExpertMemory(jnp.asarray(-1, jnp.int32), jnp.asarray(0.0, jnp.float32))
+
+
+class ExpertInfo(NamedTuple):
+    """Why the expert drives as it does this step (each a scalar).
+
+    Attributes:
+        waiting: it holds before a junction cluster for the traffic.
+        leader_gap: bumper gap to the vehicle ahead on its path, m (FAR_M if none).
+        desired_speed: its speed target after the curve caps, m/s.
+        lane_end_stop: it stops short of a lane end for a route lane change.
+    """
+
+    waiting: jax.Array
+    leader_gap: jax.Array
+    desired_speed: jax.Array
+    lane_end_stop: jax.Array
+
+
+def expert_action(
+    env: Any,
+    expert: JunctionExpertConfig,
+    state: Any,
+    target_lane: jax.Array,
+    key: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """One control action of the junction expert (``expert_step`` without its ``ExpertInfo``)."""
+    action, target, _ = expert_step(env, expert, state, target_lane, key)
+    return action, target
+
+
+def expert_step(
+    env: Any,
+    expert: JunctionExpertConfig,
+    state: Any,
+    memory: ExpertMemory,
+    key: jax.Array,
+) -> tuple[jax.Array, ExpertMemory, ExpertInfo]:
+    """One control action of the junction expert.
+
+    Args:
+        env: the ``JunctionEnv`` (``config``, ``bank``, ``tables``, ``traffic_config``).
+        expert: expert settings (including the action perturbation).
+        state: the current scene (one episode; vmap for batches).
+        memory: the ``ExpertMemory`` of the previous step (``initial_memory()`` at the start).
+        key: PRNG key for the perturbation.
+
+    Returns:
+        ``(action, memory, info)``: (2,) [steer, accel] in [-1, 1], the new memory and an
+        ``ExpertInfo``.
+    """
+    c, bank, m, ego, traffic = env.config, env.bank, state.map_id, state.ego, state.traffic
+    xy = jnp.stack([ego.x, ego.y])
+    loc = route_lib.localize(bank, m, state.route_idx, xy, ego.heading)
+    lane = loc.lane
+    # The target lane follows the ego onto each new road.
+    target_lane = memory.target_lane
+    same_road = (
+        bank.lane_road[m, jnp.maximum(target_lane, 0)] == bank.lane_road[m, jnp.maximum(lane, 0)]
+    )
+    target = jnp.where((target_lane >= 0) & same_road, target_lane, lane)
+    changing = target != lane
+
+    front_m = 0.5 * c.ego_length_m
+    w = math.ceil(expert.scan_m / SAMPLE_SPACING_M)
+    offsets = jnp.arange(w) * SAMPLE_SPACING_M
+
+    def along(chain_lane):
+        lanes, starts = _chain(bank, m, chain_lane)
+        safe = jnp.maximum(chain_lane, 0)
+        s_on, _ = project_xp(jnp, bank.lane_kind[m, safe], bank.lane_geom[m, safe], xy)
+        u = s_on + offsets
+        pts, heading, radius, _ = _chain_pose(bank, m, lanes, starts, u)
+        return lanes, starts, s_on, u, pts, heading, radius
+
+    lanes, starts, s_t, u, pts, heading, radius = along(target)
+    gap, lead_v = _corridor_gap(c, expert, traffic, pts, heading, u, s_t)
+    _, _, s_c, u_c, pts_c, heading_c, _ = along(lane)
+    gap_c, lead_v_c = _corridor_gap(c, expert, traffic, pts_c, heading_c, u_c, s_c)
+    use_c = changing & (gap_c < gap)
+    gap, lead_v = jnp.where(use_c, gap_c, gap), jnp.where(use_c, lead_v_c, lead_v)
+
+    # Curves: the fastest speed that can still slow to every cap ahead.
+    caps = jnp.sqrt(expert.lateral_accel_max * jnp.minimum(radius, FAR_M))
+    allowed = jnp.sqrt(caps**2 + 2.0 * expert.decel_comfort * offsets)
+    desired = jnp.minimum(jnp.minimum(expert.desired_speed, jnp.min(allowed)), c.ego_max_speed)
+    accel = _idm(expert, ego.speed, desired, gap, ego.speed - lead_v)
+
+    # Junctions.
+    front, rear = s_t + front_m, s_t - front_m
+    nxt, lo, entered, _, _ = _clusters_ahead(env.tables, m, lanes, starts, front, rear)
+    dist = lo - front - expert.stop_margin_m
+    t_in = _travel_time(ego.speed, lo - front, expert.accel_max, desired)
+    # The ego's path if it goes now: accelerating at accel_max up to the desired speed.
+    times = jnp.arange(expert.conflict_steps) * expert.conflict_dt_s
+    v_plan = jnp.minimum(ego.speed + expert.accel_max * times, jnp.maximum(desired, ego.speed))
+    travelled = jnp.concatenate(
+        [jnp.zeros(1), jnp.cumsum(0.5 * (v_plan[1:] + v_plan[:-1]) * expert.conflict_dt_s)]
+    )
+    plan_xy, plan_heading, _, _ = _chain_pose(bank, m, lanes, starts, s_t + travelled)
+    impatient = memory.waited_s > expert.patience_s
+    near = (nxt >= 0) & ~entered & (dist < expert.request_m)
+    wait = near & _must_wait(
+        env, expert, state, nxt, t_in, (plan_xy, plan_heading), times, impatient
+    )
+    waited = jnp.where(wait, memory.waited_s + jnp.where(ego.speed < 0.5, c.dt, 0.0), 0.0)
+    stop = _idm(expert, ego.speed, desired, jnp.maximum(dist, 0.0) + expert.min_gap, ego.speed)
+    stop = jnp.where(dist < 0.5, -c.accel_gain, stop)
+    accel = jnp.where(wait, jnp.minimum(accel, stop), accel)
+
+    # Lane changes (decided when settled on the target lane).
+    near_cluster = (nxt >= 0) & (lo - s_t < expert.change_room_m) & ~entered
+    new_target, needs_change = _change_lane(
+        env, expert, state, target, s_t, loc.d, accel, near_cluster
+    )
+    target = jnp.where(changing, target, new_target)
+    # A lane whose route needs a change: stop short of its end until the change is made.
+    end_dist = bank.lane_len[m, jnp.maximum(lane, 0)] - (s_c + front_m) - 2.0 * expert.stop_margin_m
+    end_stop = _idm(
+        expert, ego.speed, desired, jnp.maximum(end_dist, 0.0) + expert.min_gap, ego.speed
+    )
+    lane_end_stop = needs_change & (target == lane)
+    accel = jnp.where(lane_end_stop, jnp.minimum(accel, end_stop), accel)
+
+    # Steering: curvature feed-forward and a heading controller onto the target lane's centre.
+    lanes_t, starts_t = _chain(bank, m, target)
+    safe_t = jnp.maximum(target, 0)
+    s_tt, d_tt = project_xp(jnp, bank.lane_kind[m, safe_t], bank.lane_geom[m, safe_t], xy)
+    preview = jnp.reshape(s_tt + expert.preview_time_s * ego.speed, (1,))
+    _, ref_heading, _, ref_curvature = _chain_pose(bank, m, lanes_t, starts_t, preview)
+    correction = jnp.clip(
+        -expert.lateral_gain * d_tt, -expert.max_heading_rad, expert.max_heading_rad
+    )
+    heading_error = wrap_to_pi(jnp, ref_heading[0] + correction - ego.heading)
+    steer = jnp.arctan(c.wheelbase_m * ref_curvature[0]) + expert.heading_gain * heading_error
+    action = jnp.stack([steer / c.steer_gain_rad, accel / c.accel_gain])
+    noise = expert.noise_std * jax.random.normal(key, (2,))
+    info = ExpertInfo(wait, gap, desired, lane_end_stop)
+    memory = ExpertMemory(target.astype(jnp.int32), waited.astype(jnp.float32))
+    return jnp.clip(action + noise, -1.0, 1.0), memory, info
