@@ -391,7 +391,12 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
         saved = read_params(path, template, "critic networks")
         ctx.log(f"[4/6] critic pretraining: cached {path.name}")
         return saved["critic"], saved["target"]
-    frozen_cfg = dataclasses.replace(cfg.sac, freeze_actor_updates=cfg.critic_pretrain_updates)
+    # Every update of the stage keeps the actor (and a shared encoder) frozen, also those that
+    # round the update count up to whole chunks.
+    stage_updates = (
+        train_cfg.num_chunks * train_cfg.iterations_per_chunk * train_cfg.updates_per_iteration
+    )
+    frozen_cfg = dataclasses.replace(cfg.sac, freeze_actor_updates=stage_updates)
     frozen = make_sac(frozen_cfg, ctx.sac.obs_shape, ctx.sac.obs_dtype, ctx.sac.action_size)
     init = frozen.init_from(jax.random.PRNGKey(cfg.seed + 4), actor_params=actor_params)
 

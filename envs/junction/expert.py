@@ -127,28 +127,41 @@ class JunctionExpertConfig:
     noise_std: float = 0.1
 
     def __post_init__(self):
-        units = dict.fromkeys(("desired_speed", "traffic_speed"), "m/s")
-        units.update(
-            dict.fromkeys(
-                ("lateral_accel_max", "accel_max", "decel_comfort", "change_gain"), "m/s²"
-            )
-        )
-        units.update(
-            dict.fromkeys(("time_headway", "lookahead_time_s", "change_time_s", "clear_gap_s"), "s")
-        )
-        units.update(safe_time_behind_s="s", lateral_gain="rad/m", max_heading_rad="rad")
-        units["heading_gain"] = "rad/rad"
-        zero_ok = ("noise_std", "corridor_margin_m", "preview_time_s", "clear_gap_s")
-        zero_ok += ("change_gain", "safe_time_behind_s", "clear_margin_s")
+        owner = "JunctionExpertConfig"
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            unit = units.get(f.name, "m")
-            if f.name in zero_ok:
-                validation.check_number("JunctionExpertConfig", f.name, value, lo=0.0, unit=unit)
+            if f.name == "conflict_steps":
+                validation.check_int(owner, f.name, value, lo=1)
+                continue
+            unit = _UNITS.get(f.name, "m")
+            if f.name in _ZERO_OK:
+                validation.check_number(owner, f.name, value, lo=0.0, unit=unit)
             else:
-                validation.check_number(
-                    "JunctionExpertConfig", f.name, value, lo=0.0, lo_open=True, unit=unit
-                )
+                validation.check_number(owner, f.name, value, lo=0.0, lo_open=True, unit=unit)
+
+
+_UNITS = {
+    "desired_speed": "m/s",
+    **dict.fromkeys(("lateral_accel_max", "accel_max", "decel_comfort", "change_gain"), "m/s²"),
+    **dict.fromkeys(
+        ("time_headway", "preview_time_s", "clear_gap_s", "patience_s", "conflict_dt_s"), "s"
+    ),
+    "safe_time_behind_s": "s",
+    "lateral_gain": "rad/m",
+    "max_heading_rad": "rad",
+    "heading_gain": "rad/rad",
+    "delta": "",
+    "noise_std": "",
+}
+# Settings for which 0 is meaningful (off); every other one must be positive.
+_ZERO_OK = (
+    "noise_std",
+    "corridor_margin_m",
+    "preview_time_s",
+    "clear_gap_s",
+    "change_gain",
+    "safe_time_behind_s",
+)
 
 
 def _idm(expert: JunctionExpertConfig, v, desired, gap, dv):
@@ -229,15 +242,8 @@ def _lane_gaps(c, traffic, lane, s_ego):
 
 
 def _clusters_ahead(tables, m, lanes, starts, front, rear):
-    """The next cluster on the chain and where the clusters of its cluster chain lie on the
-    ego's path.
-
-    Returns:
-        ``(id or −1, start, entered, member_lo, member_hi)``: the next cluster, where it starts
-        (m along the chain), whether the front is in it, and for each member of its cluster
-        chain (``chain_member``, (Jc,)) where it starts and ends on the path (FAR_M if not on
-        the path).
-    """
+    """The next cluster on the chain: (id or −1, its start in m along the chain, whether the
+    front is in it)."""
     safe = jnp.maximum(lanes, 0)
     spans = tables.lane_cluster[m, safe]  # (3, Kc, 2)
     ids = jnp.where((lanes >= 0)[:, None], tables.lane_cluster_id[m, safe], -1)
@@ -247,15 +253,7 @@ def _clusters_ahead(tables, m, lanes, starts, front, rear):
     relevant = (ids >= 0) & (hi > rear)
     k = jnp.argmin(jnp.where(relevant, lo, FAR_M))
     has = jnp.any(relevant)
-    nxt = jnp.where(has, ids[k], -1)
-    chain = jnp.where(has, tables.chain_member[m, 0, jnp.maximum(nxt, 0)], -1)  # (Jc,)
-    match = relevant[None] & (ids[None] == chain[:, None]) & (chain[:, None] >= 0)
-    member_lo = jnp.min(jnp.where(match, lo[None], FAR_M), axis=1)
-    member_hi = jnp.where(
-        jnp.any(match, axis=1), jnp.max(jnp.where(match, hi[None], 0.0), axis=1), FAR_M
-    )
-    start = jnp.where(has, lo[k], FAR_M)
-    return nxt, start, has & (lo[k] < front), member_lo, member_hi
+    return jnp.where(has, ids[k], -1), jnp.where(has, lo[k], FAR_M), has & (lo[k] < front)
 
 
 def _travel_time(v0, distance, accel, v_max):
@@ -266,14 +264,6 @@ def _travel_time(v0, distance, accel, v_max):
     t_acc = (jnp.sqrt(v0**2 + 2.0 * accel * jnp.maximum(distance, 0.0)) - v0) / accel
     t_cruise = (v_max - v0) / accel + (distance - d_acc) / v_max
     return jnp.where(distance <= d_acc, t_acc, t_cruise)
-
-
-def _cluster_start(tables, m, cluster):
-    """Where each cluster (any shape) starts on its own lane, m."""
-    lane = jnp.maximum(tables.cluster_lane[m, jnp.maximum(cluster, 0)], 0)
-    spans = tables.lane_cluster[m, lane]  # (..., Kc, 2)
-    hit = tables.lane_cluster_id[m, lane] == cluster[..., None]
-    return jnp.sum(jnp.where(hit, spans[..., 0], 0.0), axis=-1)
 
 
 def _circles(xy, heading, length, width):
@@ -491,7 +481,7 @@ def expert_step(
 
     # Junctions.
     front, rear = s_t + front_m, s_t - front_m
-    nxt, lo, entered, _, _ = _clusters_ahead(env.tables, m, lanes, starts, front, rear)
+    nxt, lo, entered = _clusters_ahead(env.tables, m, lanes, starts, front, rear)
     dist = lo - front - expert.stop_margin_m
     t_in = _travel_time(ego.speed, lo - front, expert.accel_max, desired)
     # The ego's path if it goes now: accelerating at accel_max up to the desired speed.

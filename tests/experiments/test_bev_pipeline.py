@@ -51,5 +51,7 @@ def test_bev_smoke_pipeline_trains_the_shared_encoder_from_scenes(bev_run):
     )
     assert max(jax.tree.leaves(encoder_gap)) == 0.0
     records = [json.loads(line) for line in (bev_run / "asap_rl" / "metrics.jsonl").open()]
-    assert records and all(np.all(np.isfinite(r["train/critic_loss"])) for r in records)
+    # null where a chunk ran no update yet (replay below its minimum size)
+    losses = [x for r in records for x in r.get("train/critic_loss", []) if x is not None]
+    assert losses and np.all(np.isfinite(losses))
     assert networks.shares_encoder(ctx.sac.config.architecture)
