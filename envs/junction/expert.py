@@ -1,9 +1,10 @@
 """A rule-based expert driver for the roundabout and intersection, in control space.
 
-The expert drives its route on the lane graph. It keeps a **target lane** (its only memory,
-carried by the caller as on the highway) and follows the target lane's route chain (the lane,
-then ``route_next`` of destination class 0, twice) with pure pursuit. Its speed is the minimum
-of IDM against three things:
+The expert drives its route on the lane graph. It keeps a **target lane** and follows the
+target lane's route chain (the lane, then ``route_next`` of destination class 0, twice): the
+steering is the chain's curvature as feed-forward plus a heading controller onto the lane's
+centre (the highway expert's, bounded by ``max_heading_rad``). Its speed is the minimum of IDM
+against three things:
 
 * **the vehicle ahead on its path**: every traffic vehicle whose body reaches into the ego's
   corridor (half the ego's width plus the vehicle's half extent across the path plus
@@ -12,26 +13,31 @@ of IDM against three things:
   speed along the path;
 * **curves**: on an arc of radius r the speed is capped at √(a_lat · r), approached with
   ``decel_comfort`` (the fastest speed from which the ego can still slow to every cap ahead);
-* **junctions**: the traffic's yield rule (``envs.lanegraph.traffic_step``, read through
-  ``junction_view``). Before the next merge or crossing cluster of its chain the ego waits
-  ``stop_margin_m`` short of it while a foe of the cluster chain it would enter is held by a
-  vehicle that has not passed the shared zones, or while a vehicle asks for a foe and reaches it
-  less than ``clear_gap_s`` after the ego would — except that on the ring (priority class 0) the
-  ego does not wait for entering vehicles (class 1) standing at their line, as the traffic's
-  rule lets the ring go first. Once its body covers a cluster, the traffic treats it as a holder
-  and stops for it.
+* **junctions**, read from the traffic's own yield tables (``envs.lanegraph.traffic_step.
+  junction_view``). Within ``request_m`` of the next merge or crossing cluster of its chain the
+  ego stops ``stop_margin_m`` short of it while
+  1. a **committed holder** of a foe of its cluster chain (inside its cluster, or too close to
+     it to stop comfortably) is predicted to come within ``conflict_margin_m`` of the ego: both
+     are advanced ``conflict_steps`` × ``conflict_dt_s`` ahead, the holder at its speed along
+     its own route lanes, the ego accelerating at ``accel_max`` along its chain, each body
+     covered by three circles; uncommitted holders and requests stop for the ego once it covers
+     its cluster (the traffic's rule), so they are not waited for; or
+  2. out of courtesy, for at most ``patience_s`` of standing, a vehicle asking for a foe reaches
+     it less than ``clear_gap_s`` after the ego would, unless the ego is on the ring (priority
+     class 0) and the other enters it (class 1).
 
 **Lane changes** pass slow traffic, MOBIL-like: on a settled ego, to a neighbour lane across a
-broken line that still leads to the destination without another change (``route_lc`` 0), when
-IDM behind that lane's leader gains ``change_gain`` over the current lane, the gaps on it are
-safe (``safe_gap_ahead_m``; ``safe_gap_behind_m`` plus ``safe_time_behind_s`` times the
-follower's closing speed) and no cluster lies within ``change_room_m`` on either lane. A lane
-whose route needs a change (``route_lc`` ≠ 0) is left in that direction as soon as the gaps are
-safe, and the ego stops short of its end until then.
+broken line that still leads to the destination without another change (``route_lc`` 0) and is
+not an edge lane of its road (their curbs are tight in the bends), when IDM behind that lane's
+leader gains ``change_gain`` over the current lane, the gaps on it are safe
+(``safe_gap_ahead_m``; ``safe_gap_behind_m`` plus ``safe_time_behind_s`` times the follower's
+closing speed) and no cluster lies within ``change_room_m``. A lane whose route needs a change
+(``route_lc`` ≠ 0) is left in that direction as soon as the gaps are safe, and the ego stops
+short of its end until then.
 
-``expert_action`` is a pure function of one scene and the target lane (vmap for many).
-Random action perturbations (``noise_std``) give demonstrations their diversity, as on the
-highway.
+``expert_step`` is a pure function of one scene and the ``ExpertMemory`` (target lane, time
+waited), vmap for many. Random action perturbations (``noise_std``) give demonstrations their
+diversity, as on the highway.
 """
 
 from __future__ import annotations
