@@ -184,13 +184,13 @@ def _idm(expert: JunctionExpertConfig, v, desired, gap, dv):
     )
 
 
-def _chain(bank, m, lane):
-    """The route chain from ``lane``: lanes (3,) (−1 past the route's end) and their starts (3,)
-    in m from ``lane``'s start."""
+def _chain(bank, m, lane, dest=0):
+    """The route chain from ``lane`` to destination class ``dest`` (0: the ego's): lanes (3,)
+    (−1 past the route's end) and their starts (3,) in m from ``lane``'s start."""
     lanes = [lane]
     for _ in range(CHAIN_LANES - 1):
         prev = lanes[-1]
-        lanes.append(jnp.where(prev >= 0, bank.route_next[m, 0, jnp.maximum(prev, 0)], -1))
+        lanes.append(jnp.where(prev >= 0, bank.route_next[m, dest, jnp.maximum(prev, 0)], -1))
     lanes = jnp.stack(lanes).astype(jnp.int32)
     length = jnp.where(lanes >= 0, bank.lane_len[m, jnp.maximum(lanes, 0)], 0.0)
     starts = jnp.concatenate([jnp.zeros(1), jnp.cumsum(length)[:-1]])
@@ -296,18 +296,8 @@ def _holder_conflict(env, expert, state, view, foes, ego_path, times):
     )
     relevant = traffic.valid & committed & holds  # (N,)
 
-    def predict(lane, s, d, dest):
-        lanes = [lane]
-        for _ in range(CHAIN_LANES - 1):
-            prev = lanes[-1]
-            lanes.append(jnp.where(prev >= 0, bank.route_next[m, dest, jnp.maximum(prev, 0)], -1))
-        lanes = jnp.stack(lanes).astype(jnp.int32)
-        length = jnp.where(lanes >= 0, bank.lane_len[m, jnp.maximum(lanes, 0)], 0.0)
-        starts = jnp.concatenate([jnp.zeros(1), jnp.cumsum(length)[:-1]])
-        return lanes, starts
-
-    lanes, starts = jax.vmap(predict)(
-        jnp.maximum(traffic.lane, 0), traffic.s, traffic.d, traffic.dest
+    lanes, starts = jax.vmap(lambda lane, dest: _chain(bank, m, lane, dest))(
+        jnp.maximum(traffic.lane, 0), traffic.dest
     )  # (N, 3)
     u = traffic.s[:, None] + traffic.speed[:, None] * times[None]  # (N, T)
     pts, heading, _, _ = jax.vmap(lambda ln, st, uu: _chain_pose(bank, m, ln, st, uu))(

@@ -395,10 +395,9 @@ def step_graph_traffic(
     lane_len = bank.lane_len[m, lane]
     lane_w = bank.lane_width[m, lane]
     desired = state.lane_speeds[jnp.clip(bank.lane_idx[m, lane], 0, 5)]
-    n1 = jnp.where(valid, bank.route_next[m, dest, lane], -1)
-    n2 = jnp.where(n1 >= 0, bank.route_next[m, dest, jnp.maximum(n1, 0)], -1)
-    len_n1 = jnp.where(n1 >= 0, bank.lane_len[m, jnp.maximum(n1, 0)], 0.0)
-    prev = jnp.where(valid, state.prev_lane, -1)
+    route_path = _route_path(bank, m, state)
+    prev, _, n1, n2 = (route_path[0][:, k] for k in range(4))
+    len_n1 = route_path[1][:, 3] - route_path[1][:, 2]
     front, rear = s + half, s - half
 
     # 1. Entries: own lane, the lane being left during a change, the ego.
@@ -484,7 +483,7 @@ def step_graph_traffic(
             m,
             state,
             scene,
-            _route_path(bank, m, state),
+            route_path,
             nearest,
             ego,
             ego_ent,

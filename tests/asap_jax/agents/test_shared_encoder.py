@@ -93,8 +93,10 @@ def test_state_layout_actor_copy_and_heads_only_targets():
     assert _max_diff(_encoder(state.actor_params), _encoder(state.critic_params)) == 0.0
     for leaf in jax.tree.leaves(state.critic_params["params"]["heads"]):
         assert leaf.shape[0] == 2  # two critic heads, stacked
-    for leaf in jax.tree.leaves(_encoder(state.critic_params)):
-        assert leaf.shape[0] != 2 or leaf.ndim == 1  # one encoder, not stacked
+    obs = jax.ShapeDtypeStruct((1, SIZE, SIZE, CHANNELS), jnp.uint8)
+    single = jax.eval_shape(networks.PatchEncoder().init, jax.random.key(0), obs)["params"]
+    # One encoder, not one per critic: exactly the shapes of a lone PatchEncoder.
+    assert jax.tree.map(jnp.shape, _encoder(state.critic_params)) == jax.tree.map(jnp.shape, single)
 
 
 def test_shared_encoder_receives_no_actor_gradient():
