@@ -18,8 +18,9 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,8 +35,10 @@ from asap_jax.files import (
 )
 from envs import validation
 from envs.ego import bicycle_step
-from envs.highway.expert import RuleExpertConfig, expert_action
-from envs.highway.state import EnvState
+from envs.highway import expert as highway_expert
+from envs.highway.expert import RuleExpertConfig
+from envs.junction import expert as junction_expert
+from envs.junction.expert import JunctionExpertConfig
 
 FORMAT_VERSION = 1
 STATE_COLUMNS = ("x", "y", "heading", "speed", "accel")  # world frame, m, rad, m/s, m/s²
@@ -56,7 +59,8 @@ class Demonstrations:
             expert drove by skills).
         lengths: (E,) int32 valid states per episode (the reset state included).
         success: (E,) bool, the episode reached the destination without a collision.
-        scenes: ``EnvState`` with leaves of shape (E, K, ...): the scene at steps 0, h, 2h, ...
+        scenes: the scene state (``envs.EnvState``, ``envs.junction.state.JunctionState``)
+            with leaves of shape (E, K, ...): the scene at steps 0, h, 2h, ...
             (h = ``horizon``), K = ceil((S - 1) / h).
         horizon: steps between stored scenes (the skill length of the segments).
         metadata: free-form JSON-able description (expert, env config, seed, ...).
@@ -95,7 +99,7 @@ class Demonstrations:
 # ---------------------------------------------------------------------------------- collection
 
 
-def _ego_row(state: EnvState) -> jax.Array:
+def _ego_row(state: Any) -> jax.Array:
     e = state.ego
     return jnp.stack([e.x, e.y, e.heading, e.speed, e.accel])
 
@@ -117,6 +121,56 @@ def _finish(states, controls, active, success, scenes, horizon, metadata) -> Dem
     )
 
 
+ExpertConfig = RuleExpertConfig | JunctionExpertConfig
+
+
+class RuleDriver(NamedTuple):
+    """A scenario's rule-based expert, ready to roll out.
+
+    Attributes:
+        config: its settings (defaults filled in).
+        memory0: what it carries into the first step (a pytree).
+        act: ``act(state, memory, key) -> (action, memory)``, one perturbed control action.
+    """
+
+    config: ExpertConfig
+    memory0: Any
+    act: Callable[[Any, Any, jax.Array], tuple[jax.Array, Any]]
+
+
+def rule_driver(env: Any, expert: ExpertConfig | None = None) -> RuleDriver:
+    """The rule-based expert of ``env``'s scenario.
+    The highway's expert (``envs.highway.expert``)
+       takes a ``RuleExpertConfig``, the roundabout's and intersection's
+       (``envs.junction.expert``) a ``JunctionExpertConfig``; None gives the scenario's defaults.
+
+       Raises:
+           ValueError: ``expert`` is the other scenario family's settings.
+    """
+    from envs.junction.env import JunctionEnv
+
+    scene_env = getattr(env, "unwrapped", env)
+    junction = isinstance(scene_env, JunctionEnv)
+    wanted = JunctionExpertConfig if junction else RuleExpertConfig
+    expert = wanted() if expert is None else expert
+    if not isinstance(expert, wanted):
+        raise ValueError(
+            f"the rule expert of {type(scene_env).__name__} takes a {wanted.__name__}, got "
+            f"{type(expert).__name__}."
+        )
+    if junction:
+
+        def act(state, memory, key):
+            return junction_expert.expert_action(scene_env, expert, state, memory, key)
+
+        return RuleDriver(expert, junction_expert.initial_memory(), act)
+
+    def act(state, memory, key):
+        return highway_expert.expert_action(scene_env.config, expert, state, memory, key)
+
+    return RuleDriver(expert, jnp.asarray(-1, jnp.int32), act)
+
+
 def collect_rule_expert(
     env: Any,
     params: Any,
@@ -125,22 +179,27 @@ def collect_rule_expert(
     num_episodes: int,
     horizon: int,
     max_steps: int,
-    expert: RuleExpertConfig | None = None,
+    expert: ExpertConfig | None = None,
 ) -> Demonstrations:
     """Roll out the rule-based expert in control space (vmapped episodes, one jitted scan).
 
     Args:
-        env: the control-space highway environment (``envs.HighwayEnv``).
+        env: the control-space environment (``envs.make("highway" | "roundabout" |
+            "intersection")``).
         params: environment parameters.
         key: PRNG key (episodes and perturbations).
         num_episodes: episodes to run in parallel.
         horizon: steps between stored scenes (the skill length used later).
         max_steps: step budget per episode (rounded up to a multiple of ``horizon``); episodes
             that have not ended by then are kept as they are (``success`` false).
-        expert: expert settings (including the action perturbation); default settings if None.
+        expert: the scenario's expert settings, action perturbation included
+            (``rule_driver``); its defaults if None.
 
     Returns:
         ``Demonstrations`` with real controls.
+
+    Raises:
+        ValueError: a count below 1, or the other scenario family's expert settings.
     """
     for name, value in (
         ("num_episodes", num_episodes),
@@ -148,8 +207,7 @@ def collect_rule_expert(
         ("max_steps", max_steps),
     ):
         validation.check_int("collect_rule_expert", name, value, lo=1)
-    expert = RuleExpertConfig() if expert is None else expert
-    validation.check_type("collect_rule_expert", "expert", expert, RuleExpertConfig)
+    driver = rule_driver(env, expert)
     num_blocks = -(-max_steps // horizon)
     cfg = env.config
 
@@ -158,25 +216,22 @@ def collect_rule_expert(
         state = env.reset_state(reset_key, params)
 
         def block(carry, bk):
-            state, target = carry
-
             def sim(carry, sk):
-                state, target = carry
+                state, memory = carry
                 act_key, step_key = jax.random.split(sk)
-                action, target = expert_action(cfg, expert, state, target, act_key)
+                action, memory = driver.act(state, memory, act_key)
                 was_done = state.done
                 state, *_ = env.transition(
                     step_key, state, lambda e: bicycle_step(cfg, e, action), params
                 )
-                return (state, target), (_ego_row(state), action, ~was_done)
+                return (state, memory), (_ego_row(state), action, ~was_done)
 
-            scene = state
-            carry, out = jax.lax.scan(sim, (state, target), jax.random.split(bk, horizon))
+            scene = carry[0]
+            carry, out = jax.lax.scan(sim, carry, jax.random.split(bk, horizon))
             return carry, (scene, *out)
 
-        init = (state, jnp.asarray(-1, jnp.int32))
         (final, _), (scenes, rows, actions, active) = jax.lax.scan(
-            block, init, jax.random.split(run_key, num_blocks)
+            block, (state, driver.memory0), jax.random.split(run_key, num_blocks)
         )
         rows = jnp.concatenate([_ego_row(state)[None], rows.reshape(-1, 5)])
         success = final.arrived & ~final.crashed & ~final.out_of_road
@@ -188,7 +243,7 @@ def collect_rule_expert(
     controls = jnp.where(active[..., None], controls, jnp.nan)
     meta = {
         "expert": "rule",
-        "expert_config": dataclasses.asdict(expert),
+        "expert_config": dataclasses.asdict(driver.config),
         "max_steps": int(num_blocks * horizon),
     }
     return _finish(states, controls, active, success, scenes, horizon, meta)

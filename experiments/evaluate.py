@@ -28,7 +28,7 @@ from asap_jax.io import write_json_atomic
 from asap_jax.policy import Policy, actor_template, load_policy, make_policy, save_policy
 from asap_jax.skill_env import SkillEnv
 from asap_jax.training import TrainConfig
-from experiments.presets import PRESETS, PipelineConfig, preset
+from experiments.presets import PRESETS, SCENARIOS, PipelineConfig, preset
 from experiments.summary import SUMMARY_METRICS, record_episode, summarise
 
 # The final actors of a stage (``experiments.stages.stage_rl``): an orbax parameter directory
@@ -41,7 +41,8 @@ class EvaluateArgs:
     """Evaluate a trained ASAP-RL agent on fresh seeds.
 
     Attributes:
-        run: run directory of experiments.highway (holds config.json).
+        run: run directory of experiments.highway, .roundabout or .intersection (holds
+            config.json).
         stage: training stage folder to evaluate.
         source: where the stage's actors come from: "checkpoint" (its newest checkpoint that
             loads) or "final" (the artifact of the finished stage).
@@ -91,11 +92,18 @@ def load_config(run_dir: Path) -> PipelineConfig:
     """
     path = run_dir / "config.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{run_dir} has no config.json: is it an experiments.highway run?")
+        raise FileNotFoundError(
+            f"{run_dir} has no config.json: is it a run of experiments.highway, "
+            ".roundabout or .intersection?"
+        )
     saved = read_json(path, dict)
     if saved.get("preset") not in PRESETS:
         raise FileValidationError(f"{path} names no known preset ({saved.get('preset')!r}).")
-    base = preset(saved["preset"])
+    env = saved.get("env")
+    scenario = env.get("scenario", "highway") if isinstance(env, dict) else "highway"
+    if scenario not in SCENARIOS:
+        raise FileValidationError(f"{path} names no known scenario ({scenario!r}).")
+    base = preset(saved["preset"], scenario)
     changes = {}
     for f in dataclasses.fields(base):
         current = getattr(base, f.name)

@@ -1,5 +1,8 @@
 """ASAP-RL on the highway, end to end (paper Algorithm 1): ``python -m experiments.highway``.
 
+``experiments.roundabout`` and ``experiments.intersection`` are this command on the lane-graph
+scenarios (``main(scenario=...)``): the same stages, presets, flags, outputs and ``--resume``.
+
 Stages: (1) expert demonstrations in control space, (2) skill recovery of every segment,
 (3) actor pretraining, (4) critic pretraining with the actor frozen, (5) SAC over skills from
 both pretrained networks, (6) held-out evaluation with ``summary.json``, learning curves and a
@@ -31,6 +34,7 @@ import envs
 import experiments
 from asap_jax.files import FileValidationError
 from asap_jax.training import distributed
+from envs.junction.config import JunctionConfig, scenario_params
 from envs.validation import NonFiniteLossError
 from experiments.pipeline import (
     RunDirError,
@@ -38,7 +42,14 @@ from experiments.pipeline import (
     interruption_message,
     run_pipeline,
 )
-from experiments.presets import PRESETS, EnvParamsOverrides, PipelineConfig, preset, resolve
+from experiments.presets import (
+    PRESETS,
+    EnvParamsOverrides,
+    JunctionPipelineConfig,
+    PipelineConfig,
+    preset,
+    resolve,
+)
 from experiments.summary import SUMMARY_METRICS
 
 # Short and earlier flags, each the same as the flag it names.
@@ -94,6 +105,22 @@ class HighwayCommand:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class JunctionCommand(HighwayCommand):
+    """Run the ASAP-RL pipeline on the roundabout or the intersection (paper Algorithm 1).
+
+    Attributes:
+        config: every setting of the pipeline (``env`` is a ``JunctionConfig``).
+    """
+
+    run_dir: Annotated[
+        str | None, tyro.conf.arg(help_behavior_hint="(default: runs/<scenario>-<preset>)")
+    ] = None
+    config: Annotated[JunctionPipelineConfig, tyro.conf.arg(name="")] = dataclasses.field(
+        default_factory=JunctionPipelineConfig
+    )
+
+
 def default_preset() -> str:
     """``paper`` on an accelerator, ``cpu`` otherwise."""
     return "cpu" if jax.default_backend() == "cpu" else "paper"
@@ -122,9 +149,16 @@ def expand_aliases(argv: Sequence[str]) -> list[str]:
     return out
 
 
-def _filled(overrides: EnvParamsOverrides) -> EnvParamsOverrides:
-    """Every field set: the ``EnvParams`` default where ``overrides`` has None."""
-    defaults = envs.EnvParams()
+def _param_defaults(scenario: str) -> envs.EnvParams:
+    """The traced parameters ``scenario``'s environment starts from."""
+    if scenario == "highway":
+        return envs.EnvParams()
+    return scenario_params(JunctionConfig(scenario=scenario), envs.EnvParams())
+
+
+def _filled(overrides: EnvParamsOverrides, scenario: str = "highway") -> EnvParamsOverrides:
+    """Every field set: the scenario's default where ``overrides`` has None."""
+    defaults = _param_defaults(scenario)
     return EnvParamsOverrides(
         **{
             f.name: getattr(defaults, f.name) if v is None else v
@@ -134,9 +168,9 @@ def _filled(overrides: EnvParamsOverrides) -> EnvParamsOverrides:
     )
 
 
-def _unfilled(overrides: EnvParamsOverrides) -> EnvParamsOverrides:
-    """None wherever ``overrides`` holds the ``EnvParams`` default."""
-    defaults = envs.EnvParams()
+def _unfilled(overrides: EnvParamsOverrides, scenario: str = "highway") -> EnvParamsOverrides:
+    """None wherever ``overrides`` holds the scenario's default."""
+    defaults = _param_defaults(scenario)
     return EnvParamsOverrides(
         **{
             f.name: None if v == getattr(defaults, f.name) else v
@@ -176,34 +210,41 @@ def _raised_by_a_config(err: BaseException) -> bool:
     return any(any(r in Path(f.filename).resolve().parents for r in roots) for f in frames)
 
 
-def parse_args(argv: Sequence[str] | None = None) -> HighwayCommand:
-    """The command line as a ``HighwayCommand``; its defaults are those of ``--preset``.
+def parse_args(argv: Sequence[str] | None = None, scenario: str = "highway") -> HighwayCommand:
+    """The command line as a ``HighwayCommand`` (a ``JunctionCommand`` for the roundabout and
+    the intersection); its defaults are those of ``--preset``.
 
     Raises:
         SystemExit: ``--help``, or a malformed command line (unknown flag or choice).
         ValueError: an invalid setting, named with its value.
     """
     argv = expand_aliases(sys.argv[1:] if argv is None else argv)
-    cfg = preset(chosen_preset(argv))
-    default = HighwayCommand(config=cfg.replace(env_params=_filled(cfg.env_params)))
+    cfg = preset(chosen_preset(argv), scenario)
+    command_type = HighwayCommand if scenario == "highway" else JunctionCommand
+    default = command_type(config=cfg.replace(env_params=_filled(cfg.env_params, scenario)))
     with _setting_errors_raised():
         command = tyro.cli(
-            HighwayCommand,
+            command_type,
             default=default,
             args=argv,
-            prog="python -m experiments.highway",
-            description=_description(),
+            prog=f"python -m experiments.{scenario}",
+            description=_description(scenario),
         )
     config = command.config
+    if config.scenario != scenario:
+        raise ValueError(
+            f"--env.scenario must be {scenario!r} for experiments.{scenario}, got "
+            f"{config.scenario!r}; run python -m experiments.{config.scenario} instead."
+        )
     return dataclasses.replace(
-        command, config=config.replace(env_params=_unfilled(config.env_params))
+        command, config=config.replace(env_params=_unfilled(config.env_params, scenario))
     )
 
 
-def _description() -> str:
+def _description(scenario: str = "highway") -> str:
     aliases = ", ".join(f"{old} = {new}" for old, new in FLAG_ALIASES.items())
     return (
-        "ASAP-RL on the highway, end to end (paper Algorithm 1): expert demonstrations, skill "
+        f"ASAP-RL on the {scenario}, end to end (paper Algorithm 1): expert demonstrations, skill "
         "recovery, actor and critic pretraining, SAC over skills, held-out evaluation. Every "
         "stage caches its artifact in --run-dir; --resume continues a run. --preset picks the "
         "defaults of every other flag (--help shows those of the preset given). Short flags: "
@@ -226,7 +267,8 @@ def print_table(summary: dict) -> None:
     from rich.table import Table
 
     table = Table(
-        title=f"ASAP-RL, {summary['preset']} preset: {summary['num_seeds']} seed(s) x "
+        title=f"ASAP-RL, {summary.get('scenario', 'highway')}, {summary['preset']} preset: "
+        f"{summary['num_seeds']} seed(s) x "
         f"{summary['eval_episodes_per_seed']} held-out episodes"
     )
     table.add_column("metric")
@@ -240,17 +282,21 @@ def print_table(summary: dict) -> None:
     print("wall clock per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in wall.items()))
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, scenario: str = "highway") -> int:
+    """The command line of ``python -m experiments.<scenario>``; returns the exit status (0
+    done, 1 a non-finite loss, 2 a refused setting, file or run directory, 130 interrupted)."""
     try:
         distributed.join_from_argv(sys.argv[1:] if argv is None else argv)
-        command = parse_args(argv)
+        command = parse_args(argv, scenario)
         cfg = config_from_args(command)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    run_dir = command.run_dir or f"runs/highway-{cfg.preset}"
+    run_dir = command.run_dir or f"runs/{scenario}-{cfg.preset}"
     start = time.perf_counter()
-    print(f"asap-jax: {cfg.preset} preset on {jax.default_backend()}, run dir {run_dir}")
+    print(
+        f"asap-jax: {scenario}, {cfg.preset} preset on {jax.default_backend()}, run dir {run_dir}"
+    )
     ctx = None
     try:
         # Every start-up check (run dir, settings, memory) comes before config.json is written,

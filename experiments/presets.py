@@ -1,9 +1,11 @@
 """Presets of the ASAP-RL pipeline (``smoke``, ``cpu``, ``cpu-bev``, ``paper``) as dataclasses.
 
-``PipelineConfig`` gathers every setting of the pipeline: the environment's static
+``PipelineConfig`` gathers every setting of the highway pipeline: the environment's static
 ``HighwayConfig`` (shapes, road, observation), overrides of its traced ``EnvParams``
-(``EnvParamsOverrides``) and the agents' configs. ``preset(name)`` returns one: the paper's
-setting is the base and the other two presets replace what they scale down. ``resolve`` applies
+(``EnvParamsOverrides``) and the agents' configs. ``JunctionPipelineConfig`` is the same
+pipeline on the roundabout or the intersection: a ``JunctionConfig`` and the junction expert's
+settings in place of the highway's. ``preset(name, scenario)`` returns one: the paper's
+setting is the base and the other presets replace what they scale down. ``resolve`` applies
 the settings that follow from others (the command line calls it). Everything here is static and
 JSON-able, so it is saved with the run and compared on ``--resume``.
 """
@@ -23,9 +25,13 @@ from asap_jax.skill_env import REFERENCE_MAX_HORIZON
 from asap_jax.skills import RecoveryConfig
 from asap_jax.training import TrainConfig
 from envs import validation
+from envs.junction.config import JunctionConfig
+from envs.junction.expert import JunctionExpertConfig
 
 PresetName = Literal["smoke", "cpu", "cpu-bev", "paper"]
 PRESETS: tuple[str, ...] = typing.get_args(PresetName)
+ScenarioName = Literal["highway", "roundabout", "intersection"]
+SCENARIOS: tuple[str, ...] = typing.get_args(ScenarioName)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,9 +119,9 @@ class PipelineConfig:
         seed: base seed; stage k uses seed + k, and seed i of the final RL stage is
             seed + 100 + i.
         num_seeds: seeds of the final ASAP-RL stage, trained together in one ``vmap``.
-        env: static settings of the highway (road, traffic, observation).
-        env_params: traced parameters of the highway (traffic behaviour, rewards); None keeps
-            the default.
+        env: static settings of the scenario (road, traffic, observation).
+        env_params: traced parameters of the scenario (traffic behaviour, rewards); None keeps
+            the scenario's default.
         skill: skill semantics: paper (4 parameters) or the released code's (3).
         horizon: T, simulation steps per skill.
         expert: rule (rule-based driver in control space) or rl (a skill-space SAC agent
@@ -124,7 +130,8 @@ class PipelineConfig:
         demo_max_steps: simulation-step budget per rule-expert episode.
         demo_successful_only: keep only successful episodes (the paper's choice for the RL
             expert).
-        rule_expert: settings of the rule-based expert (action perturbation included).
+        rule_expert: settings of the scenario's rule-based expert (action perturbation
+            included).
         expert_train: training budget of the RL expert (``expert="rl"``); without it, ``train``.
         recovery: skill recovery settings.
         recovery_batch: segments per recovery call.
@@ -168,6 +175,9 @@ class PipelineConfig:
     gif_episodes: int = 1
     replay_scenes: bool | None = None
 
+    # The types of ``env`` and ``rule_expert`` (a subclass for other scenarios changes both).
+    _scenario_types = (envs.HighwayConfig, RuleExpertConfig)
+
     def __post_init__(self):
         owner = "PipelineConfig"
         count = functools.partial(validation.check_int, owner)
@@ -190,10 +200,11 @@ class PipelineConfig:
         validation.check_bool(owner, "demo_successful_only", self.demo_successful_only)
         if self.replay_scenes is not None:
             validation.check_bool(owner, "replay_scenes", self.replay_scenes)
+        env_type, expert_type = self._scenario_types
         for name, cls in (
-            ("env", envs.HighwayConfig),
+            ("env", env_type),
             ("env_params", EnvParamsOverrides),
-            ("rule_expert", RuleExpertConfig),
+            ("rule_expert", expert_type),
             ("recovery", RecoveryConfig),
             ("actor_pretrain", ActorPretrainConfig),
             ("critic_train", TrainConfig),
@@ -225,17 +236,49 @@ class PipelineConfig:
             return self.env.observation == "bev"
         return self.replay_scenes
 
-    def make_env(self) -> tuple[envs.HighwayEnv, envs.EnvParams]:
+    @property
+    def scenario(self) -> str:
+        """``"highway"``, ``"roundabout"`` or ``"intersection"``."""
+        return getattr(self.env, "scenario", "highway")
+
+    def make_env(self) -> tuple[Any, envs.EnvParams]:
         """The control-space environment and its parameters."""
-        return envs.make("highway", config=self.env, **self.env_params.overrides())
+        return envs.make(self.scenario, config=self.env, **self.env_params.overrides())
 
     def env_overrides(self) -> dict[str, Any]:
-        """The environment settings that differ from the defaults (``bev`` as a dict of its
-        differing fields), then the traced parameters that are set."""
-        out = _differences(self.env, envs.HighwayConfig())
+        """The environment settings that differ from the scenario's defaults (``bev`` as a dict
+        of its differing fields), then the traced parameters that are set."""
+        default = envs.HighwayConfig()
+        if self.scenario != "highway":
+            default = JunctionConfig(scenario=self.scenario)
+        out = _differences(self.env, default)
+        out.pop("scenario", None)
         if "bev" in out:
             out["bev"] = _differences(self.env.bev, envs.BEVConfig())
         return out | self.env_params.overrides()
+
+
+@dataclasses.dataclass(frozen=True)
+class JunctionPipelineConfig(PipelineConfig):
+    """The ASAP-RL pipeline on the roundabout or the intersection (``envs.junction``).
+
+    Every setting is ``PipelineConfig``'s, but for these two.
+
+    Attributes:
+        env: static settings of the lane-graph scenario; ``env.scenario`` names it.
+        rule_expert: settings of the junction expert (``envs.junction.expert``).
+    """
+
+    env: JunctionConfig = JunctionConfig()
+    rule_expert: JunctionExpertConfig = JunctionExpertConfig()
+
+    _scenario_types = (JunctionConfig, JunctionExpertConfig)
+
+
+def config_class(scenario: str) -> type[PipelineConfig]:
+    """``PipelineConfig`` for the highway, ``JunctionPipelineConfig`` for the junctions."""
+    validation.check_choice("config_class", "scenario", scenario, SCENARIOS)
+    return PipelineConfig if scenario == "highway" else JunctionPipelineConfig
 
 
 def _differences(value: Any, default: Any) -> dict[str, Any]:
@@ -259,8 +302,10 @@ def critic_train_like(train: TrainConfig, checkpoint_every_chunks: int = 1) -> T
     )
 
 
-def preset(name: str) -> PipelineConfig:
-    """The named preset.
+def preset(name: str, scenario: str = "highway") -> PipelineConfig:
+    """The named preset of ``scenario`` (``"highway"``, ``"roundabout"``, ``"intersection"``).
+
+    The junction presets are the highway's with the scenario's road (``junction_preset``).
 
     ``paper``: the paper's setting, meant for a GPU: 200 × 200 × 5 BEV, the paper's networks, the
     original's 10-block highway, batch 128, 3 seeds. The other presets replace parts of it.
@@ -277,6 +322,9 @@ def preset(name: str) -> PipelineConfig:
     """
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}.")
+    validation.check_choice("preset", "scenario", scenario, SCENARIOS)
+    if scenario != "highway":
+        return junction_preset(name, scenario)
     paper_train = TrainConfig(
         num_chunks=50,
         num_envs=12,
@@ -362,6 +410,48 @@ def preset(name: str) -> PipelineConfig:
         eval_episodes=4,
         eval_max_decisions=40,
     )
+
+
+def junction_preset(name: str, scenario: str) -> JunctionPipelineConfig:
+    """The highway's preset ``name`` on the roundabout or the intersection.
+
+    The agents, budgets and stages are the highway preset's. What changes:
+
+    * the road: the scenario's bank of five maps (``JunctionConfig``) with the preset's
+      observation (BEV for ``paper``, 64 x 64 for ``cpu-bev``, vector otherwise) and, as on the
+      highway's ``cpu`` presets, the time limit as a terminal;
+    * the expert: the junction expert (``envs.junction.expert``), perturbed with σ = 0.1;
+    * the episode budgets: routes are 300-640 m (the roundabout's are the longest) and the
+      time limit is the route length at 4 m/s, up to 1,600 steps, so demonstrations run for
+      1,700 steps and evaluations for 170 skills; evaluation during training runs every 5th
+      chunk (a junction step costs about 15 highway steps);
+    * ``smoke``: one map, light traffic (density 0.05) and short budgets.
+    """
+    highway = preset(name)
+    base = {
+        f.name: getattr(highway, f.name)
+        for f in dataclasses.fields(PipelineConfig)
+        if f.name not in ("env", "rule_expert")
+    }
+    env = JunctionConfig(
+        scenario=scenario,
+        observation=highway.env.observation,
+        bev=highway.env.bev,
+        timeout_is_terminal=name in ("cpu", "cpu-bev"),
+    )
+    expert = JunctionExpertConfig(noise_std=0.1)
+    if name == "smoke":
+        env = dataclasses.replace(env, num_maps=1, traffic_density=0.05)
+        return JunctionPipelineConfig(**base, env=env, rule_expert=expert)
+    train = dataclasses.replace(
+        highway.train, eval_max_steps=170, eval_every_chunks=5, eval_episodes=16
+    )
+    base.update(
+        demo_max_steps=1700,
+        eval_max_decisions=170,
+        train=train,
+    )
+    return JunctionPipelineConfig(**base, env=env, rule_expert=expert)
 
 
 def resolve(cfg: PipelineConfig, *, num_envs: int | None = None) -> PipelineConfig:

@@ -40,7 +40,6 @@ def record_episode(
     skill_env: SkillEnv, env_params: Any, policy_fn: Callable, key: jax.Array, max_decisions: int
 ) -> list[np.ndarray]:
     """RGB frames of one episode, one per skill, with the planned skill drawn (paper Fig. 6)."""
-    from envs.render import render_rgb
 
     @jax.jit
     def rollout(key):
@@ -61,7 +60,7 @@ def record_episode(
         return states, plans
 
     states, plans = rollout(key)
-    draw = jax.jit(lambda s, p: render_rgb(skill_env.config, s, trajectory=p))
+    draw = jax.jit(lambda s, p: skill_env.render_rgb(s, trajectory=p))
     frames = []
     done = np.asarray(states.done)
     for i in range(max_decisions):
@@ -110,6 +109,7 @@ def stage_evaluate(
     timed(ctx, "evaluate", evaluate_all)
     summary = summarise(per_seed)
     summary.update(
+        scenario=cfg.scenario,
         preset=cfg.preset,
         method=name,
         config_fingerprint=config_fp,

@@ -308,6 +308,26 @@ class HighwayEnv:
             return bev
         return {"vector": vector_observation(self.config, state), "bev": bev}
 
+    def render_rgb(
+        self,
+        state: EnvState,
+        *,
+        trajectory: jax.Array | None = None,
+        size_px: int = 400,
+        meters_per_px: float = 0.25,
+    ) -> jax.Array:
+        """Top-down RGB frame (S, S, 3) uint8 centred on the ego (``envs.render.render_rgb``),
+        with an optional (T, >= 2) planned trajectory in world metres drawn on top."""
+        from envs.render import render_rgb
+
+        return render_rgb(
+            self.config,
+            state,
+            trajectory=trajectory,
+            size_px=size_px,
+            meters_per_px=meters_per_px,
+        )
+
 
 def _advance(
     state: EnvState,
