@@ -41,9 +41,9 @@ from experiments.arena import (
 from experiments.claims import paper_claims
 from experiments.latent_skills import SUMMARY_NAME
 from experiments.pipeline import RunDirError, open_run_dir
+from experiments.presets import ScenarioName
 from experiments.stages import StageInterrupted
 from experiments.suites import (
-    SUITE_TITLES,
     SUITES,
     Budget,
     BudgetName,
@@ -54,6 +54,7 @@ from experiments.suites import (
     describe_budget,
     method_horizon,
     suite_methods,
+    suite_title,
 )
 
 
@@ -136,12 +137,13 @@ def run_suite(
         horizon={m: r["horizon"] for m, r in results.items()},
         labels={m: r["label"] for m, r in results.items()},
         eliminated_at=ranking.first_round.eliminated_at,
-        title=f"{SUITE_TITLES.get(suite, suite)}: {b.name} budget, mean ± std over seeds",
+        title=f"{suite_title(suite, b.pipeline.scenario)}: {b.name} budget, mean ± std over seeds",
     )
     previous = read_json_if_exists(out_dir / "results.json") or {}
     payload = {
-        "title": SUITE_TITLES.get(suite, suite),
+        "title": suite_title(suite, b.pipeline.scenario),
         "suite": suite,
+        "scenario": b.pipeline.scenario,
         "figure": "curves.png",
         "budget": {
             "name": b.name,
@@ -197,6 +199,8 @@ class CompareCommand:
         budget: smoke: about 2 min per suite (tests); cpu: about 20 min per suite on 2 CPU
             cores (vector observation); paper: the paper preset (BEV, paper networks), for a
             GPU.
+        scenario: highway, roundabout or intersection (the paper's Fig. 5 columns; its
+            ablations, Figs. 7 and 8, ran on the roundabout).
         observation: what every method sees: vector, or bev (the 5-channel BEV with the same
             image networks for all: under cpu the cpu-bev preset's 64 x 64 raster and shared
             patch encoder); default: the budget's own (vector for smoke and cpu, bev for paper).
@@ -216,13 +220,15 @@ class CompareCommand:
 
     suite: SuiteName
     budget: BudgetName
+    scenario: ScenarioName = "highway"
     observation: Annotated[
         ObservationName | None, tyro.conf.arg(help_behavior_hint="(default: the budget's own)")
     ] = None
     out_dir: Annotated[
         str | None,
         tyro.conf.arg(
-            help_behavior_hint="(default: runs/compare-<suite>-<budget>[-<observation>])"
+            help_behavior_hint="(default: runs/compare-[<scenario>-]<suite>-<budget>"
+            "[-<observation>], no scenario for the highway)"
         ),
     ] = None
     resume: bool = False
@@ -262,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args = parse_args(argv)
     suffix = "" if args.observation is None else f"-{args.observation}"
-    out_dir = Path(args.out_dir or f"runs/compare-{args.suite}-{args.budget}{suffix}")
+    where = "" if args.scenario == "highway" else f"{args.scenario}-"
+    out_dir = Path(args.out_dir or f"runs/compare-{where}{args.suite}-{args.budget}{suffix}")
     analysis = None
     if args.analysis is not None:
         try:
@@ -271,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: cannot read --analysis: {err}", file=sys.stderr)
             return 2
     command = "python -m experiments.compare " + shlex.join(sys.argv[1:] if argv is None else argv)
-    b = budget(args.budget, args.observation)
+    b = budget(args.budget, args.observation, args.scenario)
     if args.devices is not None:
         try:
             resolve_devices(args.devices)
@@ -279,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --devices: {err}", file=sys.stderr)
             return 2
     print(
-        f"asap-jax compare: suite {args.suite}, budget {args.budget}, observation "
+        f"asap-jax compare: {args.scenario}, suite {args.suite}, budget {args.budget}, "
+        "observation "
         f"{b.pipeline.env.observation} on "
         f"{jax.default_backend()}, out dir {out_dir}"
     )

@@ -1,7 +1,7 @@
 """The paper's experiment suites, their methods and the budgets that make them comparable.
 
-Suites (all on the same highway, observation and simulation-step budget, 3 seeds per method
-trained together in one ``vmap``):
+Suites (all in the same scenario (highway, roundabout or intersection), observation and
+simulation-step budget, 3 seeds per method trained together in one ``vmap``):
 
     main          PPO, SAC (control space), Constant-SAC (one control held T steps), TaEc-RL and
                   SPiRL (SAC over a VAE's latent skills), ASAP-RL
@@ -27,7 +27,7 @@ from asap_jax.agents.ppo import PPOConfig
 from asap_jax.training import TrainConfig
 from envs import validation
 from experiments.latent_skills import LatentSkillsConfig
-from experiments.presets import PipelineConfig, preset
+from experiments.presets import SCENARIOS, PipelineConfig, preset
 
 BudgetName = Literal["smoke", "cpu", "paper"]
 BUDGETS: tuple[str, ...] = typing.get_args(BudgetName)
@@ -108,10 +108,15 @@ SUITES: dict[str, tuple[str, ...]] = {
     "priors": ("no_prior", "bc", "init_actor", "kl_init_actor", "asap_rl"),
 }
 SUITE_TITLES = {
-    "main": "ASAP-RL against control-space baselines (paper Fig. 5, highway)",
+    "main": "ASAP-RL against control-space baselines (paper Fig. 5)",
     "skill_length": "Influence of the skill length T (paper Fig. 7)",
     "priors": "Influence of the expert prior (paper Fig. 8)",
 }
+
+
+def suite_title(suite: str, scenario: str = "highway") -> str:
+    """The report title of ``suite`` run in ``scenario``."""
+    return f"{SUITE_TITLES.get(suite, suite)}, {scenario}"
 
 
 def suite_methods(suite: str) -> list[Method]:
@@ -174,8 +179,8 @@ class Budget:
         return t.iterations_per_chunk * t.rollout_steps * t.num_envs * self.base_horizon
 
 
-def budget(name: str, observation: str | None = None) -> Budget:
-    """The named comparison budget, derived from ``preset(name)``.
+def budget(name: str, observation: str | None = None, scenario: str = "highway") -> Budget:
+    """The named comparison budget in ``scenario``, derived from ``preset(name, scenario)``.
 
     ``observation`` (``"vector"`` or ``"bev"``; None keeps the budget's own) sets what every
     method sees. ``"bev"`` gives every method the 5-channel BEV of 100 m × 100 m and the same
@@ -189,12 +194,15 @@ def budget(name: str, observation: str | None = None) -> Budget:
     stage (8 chunks of 40k simulation steps per seed), evaluation every chunk, 64 expert
     episodes and 1000 critic pretraining updates, so a suite fits ~20 minutes on 2 CPU cores.
     ``paper``: the paper preset unchanged (BEV, paper networks, 50 chunks), for a GPU.
+    On the roundabout and the intersection the budgets are the same but for the scenario's
+    road, expert and episode lengths (``presets.junction_preset``).
     The latent skills take ``LatentSkillsConfig``'s defaults (3000 VAE and 2000 prior updates),
     20 of each under ``smoke``.
     """
     if name not in BUDGETS:
         raise ValueError(f"unknown budget {name!r}; choose one of {BUDGETS}.")
-    base = preset(name)
+    validation.check_choice("budget", "scenario", scenario, SCENARIOS)
+    base = preset(name, scenario)
     latent = LatentSkillsConfig(horizon=base.horizon)
     if name == "smoke":
         pipeline = base.replace(
@@ -235,14 +243,14 @@ def _with_observation(pipeline: PipelineConfig, name: str, observation: str) -> 
     if observation == pipeline.env.observation:
         return pipeline
     if observation == "vector":
-        env = pipeline.env.replace(observation="vector")
+        env = dataclasses.replace(pipeline.env, observation="vector")
         return pipeline.replace(env=env, sac=dataclasses.replace(pipeline.sac, architecture="mlp"))
     if name == "cpu":
-        bev = preset("cpu-bev")
+        bev = preset("cpu-bev", pipeline.scenario)
         return pipeline.replace(env=bev.env, sac=bev.sac)
     size = 16 if name == "smoke" else pipeline.env.bev.size_px
     raster = envs.BEVConfig(size_px=size, meters_per_px=100.0 / size)
-    env = pipeline.env.replace(observation="bev", bev=raster)
+    env = dataclasses.replace(pipeline.env, observation="bev", bev=raster)
     return pipeline.replace(env=env, sac=dataclasses.replace(pipeline.sac, architecture="patch"))
 
 
@@ -352,8 +360,8 @@ def describe_budget(b: Budget) -> str:
         f"episodes per seed, at most {t.eval_max_steps * b.base_horizon} simulation steps each. "
         f"Priors: {b.pipeline.demo_episodes} {b.pipeline.expert}-expert episodes, "
         f"{b.pipeline.actor_pretrain.epochs} actor pretraining epochs, "
-        f"{b.pipeline.critic_pretrain_updates} critic pretraining updates. Environment "
-        f"overrides {b.pipeline.env_overrides()} (observation "
+        f"{b.pipeline.critic_pretrain_updates} critic pretraining updates. Scenario "
+        f"{b.pipeline.scenario}, environment overrides {b.pipeline.env_overrides()} (observation "
         f"{b.pipeline.env.observation}), SAC {b.pipeline.sac.architecture} "
         f"{list(b.pipeline.sac.hidden_sizes)}. Latent skills: a {b.base_horizon}-step "
         f"trajectory VAE ({b.latent.num_steps} updates) on {b.latent.num_trajectories:,} "
