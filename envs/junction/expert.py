@@ -67,6 +67,7 @@ __all__ = [
 
 SAMPLE_SPACING_M = 0.5  # path samples of the leader and curve scans, m
 CHAIN_LANES = 3  # the target lane and the next two route lanes
+MOVING_SPEED = 1.0  # m/s: slower vehicles asking for a cluster are standing, not arriving
 
 
 @dataclasses.dataclass(frozen=True)
@@ -327,8 +328,11 @@ def _must_wait(env, expert, state, nxt, t_in, ego_path, times, impatient):
     asks_foe = jnp.any(
         (view.next_cluster[:, None, None] == foes[None]) & (foes[None] >= 0), axis=(1, 2)
     )
-    asking = traffic.valid & asks_foe & (view.granted < 0) & (view.stop_dist < FAR_M)
-    t_other = jnp.maximum(view.stop_dist, 0.0) / jnp.maximum(traffic.speed, 1.0)
+    # Only a vehicle that is arriving: one standing at its stop line waits for another holder
+    # (it has no grant), and the committed-holder test covers it once it is granted and goes.
+    arriving = traffic.speed > MOVING_SPEED
+    asking = traffic.valid & asks_foe & (view.granted < 0) & (view.stop_dist < FAR_M) & arriving
+    t_other = jnp.maximum(view.stop_dist, 0.0) / jnp.maximum(traffic.speed, MOVING_SPEED)
     ring = tables.cluster_class[m, jnp.maximum(nxt, 0)] == 0
     other_class = tables.cluster_class[m, jnp.maximum(view.next_cluster, 0)]
     defer = ring & (other_class == 1)
