@@ -70,6 +70,9 @@ from envs.lanegraph.traffic_step import step_graph_traffic
 from envs.lanegraph.traffic_tables import build_traffic_tables
 
 METRIC_NAMES = ("success", "road_completion", "collision", "passed_cars", "timeout", "mean_speed")
+# The route ahead in the vector observation: centre-line points this far along the ego's lane.
+ROUTE_PREVIEW_M = (5.0, 10.0, 20.0, 30.0)
+ROUTE_FEATURES = 2 * len(ROUTE_PREVIEW_M)
 ARRIVAL_MARGIN_M = 5.0
 
 
@@ -118,8 +121,8 @@ class JunctionEnv:
 
     @property
     def vector_size(self) -> int:
-        """Length of the vector observation (as the highway's)."""
-        return EGO_FEATURES + VEHICLE_FEATURES * self.config.num_nearest
+        """Length of the vector observation: the highway's and the route preview."""
+        return EGO_FEATURES + ROUTE_FEATURES + VEHICLE_FEATURES * self.config.num_nearest
 
     @property
     def observation_shape(self) -> tuple[int, ...] | dict[str, tuple[int, ...]]:
@@ -408,12 +411,18 @@ class JunctionEnv:
         )
 
     def vector_observation(self, state: JunctionState) -> jax.Array:
-        """Vector observation, float32 of length 7 + 5 K, the highway's layout on the route.
+        """Vector observation, float32 of length 7 + 8 + 5 K: the highway's layout on the route,
+        with the route ahead after the ego features.
 
         Ego features: speed / v_max, heading relative to the lane it is on (rad), lateral offset
         from that lane's centre / lane width, distances to the route road's right and left
-        edges / 10 m, the remaining fraction of the route and of the time limit. Then the K
-        nearest vehicles as the highway's (``envs.highway.env.vector_observation``).
+        edges / 10 m, the remaining fraction of the route and of the time limit. Route ahead:
+        for the centre line of the ego's lane and its route successors at ``ROUTE_PREVIEW_M``
+        (5, 10, 20, 30 m) ahead of the ego's projection, the point's lateral position in the
+        ego frame / 10 m (positive to the left), then its heading relative to the ego's (rad).
+        A vector observation cannot see the roundabout's bends or a turn at the intersection
+        otherwise. Then the K nearest vehicles as the highway's
+        (``envs.highway.env.vector_observation``).
         """
         c, bank, m, ego = self.config, self.bank, state.map_id, state.ego
         xy = jnp.stack([ego.x, ego.y])
@@ -435,9 +444,16 @@ class JunctionEnv:
                 1.0 - state.step / jnp.maximum(state.time_limit, 1),
             ]
         )
-        return jnp.concatenate([ego_feat, nearest_vehicle_features(c, ego, state.traffic)]).astype(
-            jnp.float32
-        )
+        lanes, starts = route_lib.route_chain(bank, m, lane)
+        ahead = loc.s + jnp.asarray(ROUTE_PREVIEW_M, jnp.float32)
+        pts, heading, _, _ = route_lib.chain_pose(bank, m, lanes, starts, ahead)
+        dx, dy = pts[:, 0] - ego.x, pts[:, 1] - ego.y
+        lateral = -jnp.sin(ego.heading) * dx + jnp.cos(ego.heading) * dy
+        turn = heading - ego.heading
+        route_feat = jnp.concatenate([lateral / 10.0, jnp.arctan2(jnp.sin(turn), jnp.cos(turn))])
+        return jnp.concatenate(
+            [ego_feat, route_feat, nearest_vehicle_features(c, ego, state.traffic)]
+        ).astype(jnp.float32)
 
 
 def _lane_gain(bank, m, loc, start_xy, xy):

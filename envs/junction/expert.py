@@ -51,7 +51,7 @@ import jax.numpy as jnp
 
 from envs import validation
 from envs.junction import route as route_lib
-from envs.lanegraph.geometry import LANE_ARC, LINE_BROKEN, pose_xp, project_xp, wrap_to_pi
+from envs.lanegraph.geometry import LINE_BROKEN, project_xp, wrap_to_pi
 from envs.lanegraph.traffic_step import junction_view
 from envs.neighbours import FAR_M
 from envs.traffic import idm_acceleration
@@ -66,7 +66,6 @@ __all__ = [
 ]
 
 SAMPLE_SPACING_M = 0.5  # path samples of the leader and curve scans, m
-CHAIN_LANES = 3  # the target lane and the next two route lanes
 MOVING_SPEED = 1.0  # m/s: slower vehicles asking for a cluster are standing, not arriving
 
 
@@ -185,34 +184,6 @@ def _idm(expert: JunctionExpertConfig, v, desired, gap, dv):
     )
 
 
-def _chain(bank, m, lane, dest=0):
-    """The route chain from ``lane`` to destination class ``dest`` (0: the ego's): lanes (3,)
-    (−1 past the route's end) and their starts (3,) in m from ``lane``'s start."""
-    lanes = [lane]
-    for _ in range(CHAIN_LANES - 1):
-        prev = lanes[-1]
-        lanes.append(jnp.where(prev >= 0, bank.route_next[m, dest, jnp.maximum(prev, 0)], -1))
-    lanes = jnp.stack(lanes).astype(jnp.int32)
-    length = jnp.where(lanes >= 0, bank.lane_len[m, jnp.maximum(lanes, 0)], 0.0)
-    starts = jnp.concatenate([jnp.zeros(1), jnp.cumsum(length)[:-1]])
-    return lanes, starts
-
-
-def _chain_pose(bank, m, lanes, starts, u):
-    """World points (W, 2), headings (W,), curve radii (W,) (FAR_M on straights) and signed
-    curvatures (W,) (1/m, positive to the left) at arc lengths ``u`` (W,) along the chain; past
-    its last lane the last lane is extrapolated."""
-    last = jnp.sum(lanes >= 0) - 1
-    k = jnp.minimum(jnp.sum(u[:, None] >= starts[None, 1:], axis=1), last)
-    lane = jnp.maximum(lanes[k], 0)
-    kind, geom = bank.lane_kind[m, lane], bank.lane_geom[m, lane]
-    xy, heading = pose_xp(jnp, kind, geom, u - starts[k], jnp.zeros_like(u))
-    arc = kind == LANE_ARC
-    radius = jnp.where(arc, geom[:, 2], FAR_M)
-    curvature = jnp.where(arc, geom[:, 4] / jnp.where(arc, geom[:, 2], 1.0), 0.0)
-    return xy, heading, radius, curvature
-
-
 def _corridor_gap(c, expert, traffic, pts, heading, u, s_ego):
     """Bumper gap (m) to the nearest vehicle reaching into the corridor along ``pts`` (W, 2)
     ahead of ``s_ego``, and that vehicle's speed along the path (m/s)."""
@@ -297,11 +268,11 @@ def _holder_conflict(env, expert, state, view, foes, ego_path, times):
     )
     relevant = traffic.valid & committed & holds  # (N,)
 
-    lanes, starts = jax.vmap(lambda lane, dest: _chain(bank, m, lane, dest))(
+    lanes, starts = jax.vmap(lambda lane, dest: route_lib.route_chain(bank, m, lane, dest))(
         jnp.maximum(traffic.lane, 0), traffic.dest
     )  # (N, 3)
     u = traffic.s[:, None] + traffic.speed[:, None] * times[None]  # (N, T)
-    pts, heading, _, _ = jax.vmap(lambda ln, st, uu: _chain_pose(bank, m, ln, st, uu))(
+    pts, heading, _, _ = jax.vmap(lambda ln, st, uu: route_lib.chain_pose(bank, m, ln, st, uu))(
         lanes, starts, u
     )
     h_c, h_r = _circles(pts, heading, traffic.length[:, None], traffic.width[:, None])
@@ -459,11 +430,11 @@ def expert_step(
     offsets = jnp.arange(w) * SAMPLE_SPACING_M
 
     def along(chain_lane):
-        lanes, starts = _chain(bank, m, chain_lane)
+        lanes, starts = route_lib.route_chain(bank, m, chain_lane)
         safe = jnp.maximum(chain_lane, 0)
         s_on, _ = project_xp(jnp, bank.lane_kind[m, safe], bank.lane_geom[m, safe], xy)
         u = s_on + offsets
-        pts, heading, radius, _ = _chain_pose(bank, m, lanes, starts, u)
+        pts, heading, radius, _ = route_lib.chain_pose(bank, m, lanes, starts, u)
         return lanes, starts, s_on, u, pts, heading, radius
 
     lanes, starts, s_t, u, pts, heading, radius = along(target)
@@ -490,7 +461,7 @@ def expert_step(
     travelled = jnp.concatenate(
         [jnp.zeros(1), jnp.cumsum(0.5 * (v_plan[1:] + v_plan[:-1]) * expert.conflict_dt_s)]
     )
-    plan_xy, plan_heading, _, _ = _chain_pose(bank, m, lanes, starts, s_t + travelled)
+    plan_xy, plan_heading, _, _ = route_lib.chain_pose(bank, m, lanes, starts, s_t + travelled)
     impatient = memory.waited_s > expert.patience_s
     near = (nxt >= 0) & ~entered & (dist < expert.request_m)
     wait = near & _must_wait(
@@ -516,11 +487,11 @@ def expert_step(
     accel = jnp.where(lane_end_stop, jnp.minimum(accel, end_stop), accel)
 
     # Steering: curvature feed-forward and a heading controller onto the target lane's centre.
-    lanes_t, starts_t = _chain(bank, m, target)
+    lanes_t, starts_t = route_lib.route_chain(bank, m, target)
     safe_t = jnp.maximum(target, 0)
     s_tt, d_tt = project_xp(jnp, bank.lane_kind[m, safe_t], bank.lane_geom[m, safe_t], xy)
     preview = jnp.reshape(s_tt + expert.preview_time_s * ego.speed, (1,))
-    _, ref_heading, _, ref_curvature = _chain_pose(bank, m, lanes_t, starts_t, preview)
+    _, ref_heading, _, ref_curvature = route_lib.chain_pose(bank, m, lanes_t, starts_t, preview)
     correction = jnp.clip(
         -expert.lateral_gain * d_tt, -expert.max_heading_rad, expert.max_heading_rad
     )

@@ -37,7 +37,8 @@ import jax
 import jax.numpy as jnp
 
 from envs.lanegraph.bank import MapBank
-from envs.lanegraph.geometry import LANE_PAD, heading_xp, project_xp
+from envs.lanegraph.geometry import LANE_ARC, LANE_PAD, heading_xp, pose_xp, project_xp
+from envs.neighbours import FAR_M
 
 SURFACE_MARGIN_M = 0.6  # MetaDrive's SIDEWALK_LINE_DIST: lane surface beyond each line, m
 END_MARGIN_M = 4.0  # a lane contains points up to this far before its start and past its end, m
@@ -202,3 +203,47 @@ def initial_location(
         heading: () ego heading in rad.
     """
     return localize(bank, map_id, jnp.int32(0), xy, heading)
+
+
+CHAIN_LANES = 3  # a lane and the next two lanes of its route
+
+
+def route_chain(
+    bank: MapBank, m: jax.Array, lane: jax.Array, dest: jax.Array | int = 0
+) -> tuple[jax.Array, jax.Array]:
+    """The route chain from ``lane`` to destination class ``dest`` (0: the ego's): ``lane`` and
+    the next ``CHAIN_LANES - 1`` lanes of that route (``bank.route_next``).
+
+    Returns:
+        ``(lanes, starts)``: (CHAIN_LANES,) int32 lane ids (−1 past the route's end) and their
+        starts in m along the chain from ``lane``'s start.
+    """
+    lanes = [lane]
+    for _ in range(CHAIN_LANES - 1):
+        prev = lanes[-1]
+        lanes.append(jnp.where(prev >= 0, bank.route_next[m, dest, jnp.maximum(prev, 0)], -1))
+    lanes = jnp.stack(lanes).astype(jnp.int32)
+    length = jnp.where(lanes >= 0, bank.lane_len[m, jnp.maximum(lanes, 0)], 0.0)
+    starts = jnp.concatenate([jnp.zeros(1), jnp.cumsum(length)[:-1]])
+    return lanes, starts
+
+
+def chain_pose(
+    bank: MapBank, m: jax.Array, lanes: jax.Array, starts: jax.Array, u: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The centre line of a ``route_chain`` at arc lengths ``u`` (W,) m from its start; past
+    its last lane the last lane is extrapolated.
+
+    Returns:
+        ``(xy, heading, radius, curvature)``: world points (W, 2) m, headings (W,) rad, curve
+        radii (W,) m (FAR_M on straights) and signed curvatures (W,) 1/m (positive to the left).
+    """
+    last = jnp.sum(lanes >= 0) - 1
+    k = jnp.minimum(jnp.sum(u[:, None] >= starts[None, 1:], axis=1), last)
+    lane = jnp.maximum(lanes[k], 0)
+    kind, geom = bank.lane_kind[m, lane], bank.lane_geom[m, lane]
+    xy, heading = pose_xp(jnp, kind, geom, u - starts[k], jnp.zeros_like(u))
+    arc = kind == LANE_ARC
+    radius = jnp.where(arc, geom[:, 2], FAR_M)
+    curvature = jnp.where(arc, geom[:, 4] / jnp.where(arc, geom[:, 2], 1.0), 0.0)
+    return xy, heading, radius, curvature
