@@ -154,3 +154,25 @@ def test_a_file_from_another_configuration_is_refused(tiny, tmp_path):
     (tmp_path / "empty.npz").write_bytes(b"")
     with pytest.raises(demos_lib.DemoFileError, match=r"empty\.npz is not a readable"):
         demos_lib.load(tmp_path / "empty.npz", template)
+
+
+def test_each_scenario_family_takes_its_own_expert_settings(tiny):
+    from envs.junction.expert import JunctionExpertConfig
+
+    env, _, _ = tiny
+    assert isinstance(demos_lib.rule_driver(env).config, RuleExpertConfig)
+    junction, _ = envs.make("intersection", num_maps=1)
+    driver = demos_lib.rule_driver(envs.AutoResetWrapper(junction))  # wrappers are seen through
+    assert isinstance(driver.config, JunctionExpertConfig)
+    with pytest.raises(ValueError, match="JunctionEnv takes a JunctionExpertConfig"):
+        demos_lib.rule_driver(junction, RuleExpertConfig())
+    with pytest.raises(ValueError, match="HighwayEnv takes a RuleExpertConfig"):
+        demos_lib.collect_rule_expert(
+            env,
+            None,
+            jax.random.PRNGKey(0),
+            num_episodes=1,
+            horizon=5,
+            max_steps=10,
+            expert=JunctionExpertConfig(),
+        )

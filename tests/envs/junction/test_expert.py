@@ -1,9 +1,10 @@
-"""The junction expert (``envs.junction.expert``): its settings are checked, and on a small
-batch of roundabout episodes with the demonstrations' perturbation it arrives above a floor.
+"""The junction expert (``envs.junction.expert``): its settings are checked, on a small batch
+of roundabout episodes with the demonstrations' perturbation it arrives above a floor, and the
+vector observation's route preview shows the path it drives.
 
-Over 256 episodes it arrives in 85 % with 2.3 % collisions (README); the floor here is one
-fixed-seed batch of 8 (5 arrive, 2 crash on this machine), deterministic on one machine, so it
-catches a regression, not a small drift."""
+Over 128 episodes it arrives in 82 % with 4.7 % collisions (README); the floor here is one
+fixed-seed batch of 8, deterministic on one machine, so it catches a regression, not a small
+drift."""
 
 from __future__ import annotations
 
@@ -58,3 +59,53 @@ def test_expert_arrives_without_crashing_on_a_small_roundabout_batch():
     assert arrived.sum() >= 5
     assert np.asarray(final.crashed).sum() <= 2
     assert np.any(np.asarray(waited))  # it met traffic at a junction and yielded
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["roundabout", "intersection"])
+def test_the_route_preview_shows_where_the_expert_drives(scenario):
+    """The preview point 10 m ahead (ego frame, ``envs.junction.env.ROUTE_PREVIEW_M``) against
+    where the unperturbed expert, which follows lane centres, actually is 10 m later, over the
+    windows in which it keeps its lane (a lane change leaves the previewed lane)."""
+    from envs.junction import route as route_lib
+    from envs.junction.env import EGO_FEATURES, ROUTE_PREVIEW_M
+
+    env, params = envs.make(scenario, num_maps=1)
+    expert = expert_lib.JunctionExpertConfig(noise_std=0.0)
+    steps = 400
+
+    def body(carry, k):
+        st, memory = carry
+        e = st.ego
+        xy = jnp.stack([e.x, e.y])
+        lane = route_lib.localize(env.bank, st.map_id, st.route_idx, xy, e.heading).lane
+        action, new_memory, _ = expert_lib.expert_step(env, expert, st, memory, k)
+        obs = env.observe(st, params)
+        new = env.transition(k, st, lambda e: ego_lib.bicycle_step(env.config, e, action), params)
+        keeps = (memory.target_lane < 0) | (memory.target_lane == lane)
+        return (new[0], new_memory), (obs, jnp.stack([e.x, e.y, e.heading]), st.done, keeps)
+
+    @jax.jit
+    def rollout(key):
+        state = env.reset_state(key, params)
+        init = (state, expert_lib.initial_memory())
+        return jax.lax.scan(body, init, jax.random.split(key, steps))[1]
+
+    obs, pose, done, keeps = map(np.asarray, rollout(jax.random.key(0)))
+    live = int(np.argmax(done)) if done.any() else steps
+    predicted = 10.0 * obs[:live, EGO_FEATURES + ROUTE_PREVIEW_M.index(10.0)]
+    travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pose[:live, :2], axis=0).T))])
+    pairs = []
+    for t in range(live):
+        later = np.searchsorted(travelled, travelled[t] + 10.0)
+        if later >= live:
+            break
+        if keeps[t : later + 1].all():
+            dx, dy = pose[later, :2] - pose[t, :2]
+            pairs.append((predicted[t], -np.sin(pose[t, 2]) * dx + np.cos(pose[t, 2]) * dy))
+    predicted, actual = np.asarray(pairs).T
+    bends = np.abs(actual) > 1.0
+    assert len(actual) > 100 and bends.sum() > 20, (len(actual), bends.sum())  # it turned
+    errors = np.abs(predicted - actual)
+    assert np.median(errors) < 0.3 and np.quantile(errors, 0.9) < 1.0, np.quantile(errors, 0.9)
+    assert np.all(np.sign(predicted[bends]) == np.sign(actual[bends]))
