@@ -27,7 +27,6 @@ import tyro
 
 import envs
 from benchmarks.common import print_table, write_result
-from envs import ego as ego_lib
 from envs.junction import expert as expert_lib
 
 FOLLOW_M = 10.0  # a leader closer than this (bumper gap) counts as following
@@ -59,26 +58,10 @@ def roll_out(scenario: str, episodes: int, noise_std: float, seed: int) -> dict[
     num_steps = int(np.max(np.asarray(states.time_limit)))  # every episode ends by then
 
     def episode(state, key):
-        def body(carry, k):
-            st, memory = carry
-            act_key, step_key = jax.random.split(k)
-            action, memory, info = expert_lib.expert_step(env, expert, st, memory, act_key)
-            move = lambda e: ego_lib.bicycle_step(env.config, e, action)
-            new = env.transition(step_key, st, move, params)[0]
-            new = jax.tree.map(lambda a, b: jnp.where(st.done, a, b), st, new)
-            live = ~st.done
-            kept = jnp.stack(
-                [
-                    live,
-                    live & (st.ego.speed < 0.5),
-                    live & info.waiting,
-                    live & ~info.waiting & (info.leader_gap < FOLLOW_M),
-                ]
-            )
-            return (new, memory), kept
-
-        init = (state, expert_lib.initial_memory())
-        (final, _), kept = jax.lax.scan(body, init, jax.random.split(key, num_steps))
+        final, trace = expert_lib.drive(env, params, expert, state, key, num_steps)
+        live, waiting = trace.live, trace.live & trace.info.waiting
+        following = live & ~trace.info.waiting & (trace.info.leader_gap < FOLLOW_M)
+        kept = jnp.stack([live, live & (trace.speed < 0.5), waiting, following], axis=1)
         return final, kept.sum(axis=0)
 
     start = time.perf_counter()

@@ -49,6 +49,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from envs import ego as ego_lib
 from envs import validation
 from envs.junction import route as route_lib
 from envs.lanegraph.geometry import LINE_BROKEN, project_xp, wrap_to_pi
@@ -60,6 +61,8 @@ __all__ = [
     "ExpertInfo",
     "ExpertMemory",
     "JunctionExpertConfig",
+    "Trace",
+    "drive",
     "expert_action",
     "expert_step",
     "initial_memory",
@@ -502,3 +505,47 @@ def expert_step(
     info = ExpertInfo(wait, gap, desired, lane_end_stop)
     memory = ExpertMemory(target.astype(jnp.int32), waited.astype(jnp.float32))
     return jnp.clip(action + noise, -1.0, 1.0), memory, info
+
+
+class Trace(NamedTuple):
+    """Per-step record of ``drive`` (leading axis: the step).
+
+    Attributes:
+        live: the episode had not ended before the step.
+        speed: the ego's speed before the step, m/s.
+        info: the expert's ``ExpertInfo`` of the step.
+    """
+
+    live: jax.Array
+    speed: jax.Array
+    info: ExpertInfo
+
+
+def drive(
+    env: Any,
+    params: Any,
+    expert: JunctionExpertConfig,
+    state: Any,
+    key: jax.Array,
+    num_steps: int,
+) -> tuple[Any, Trace]:
+    """Let the expert drive one episode for ``num_steps`` simulation steps (``lax.scan``;
+    vmap over states and keys for a batch). The scene freezes once the episode ends.
+
+    Returns:
+        ``(final, trace)``: the last scene and the per-step ``Trace``.
+    """
+
+    def body(carry, k):
+        st, memory = carry
+        act_key, step_key = jax.random.split(k)
+        action, memory, info = expert_step(env, expert, st, memory, act_key)
+        move = lambda e: ego_lib.bicycle_step(env.config, e, action)
+        new = env.transition(step_key, st, move, params)[0]
+        new = jax.tree.map(lambda a, b: jnp.where(st.done, a, b), st, new)
+        return (new, memory), Trace(~st.done, st.ego.speed, info)
+
+    (final, _), trace = jax.lax.scan(
+        body, (state, initial_memory()), jax.random.split(key, num_steps)
+    )
+    return final, trace

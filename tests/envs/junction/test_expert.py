@@ -39,19 +39,8 @@ def test_expert_arrives_without_crashing_on_a_small_roundabout_batch():
     num_steps = int(np.max(np.asarray(states.time_limit)))  # every episode ends by then
 
     def episode(state, run_key):
-        def body(carry, k):
-            st, memory = carry
-            act_key, step_key = jax.random.split(k)
-            action, memory, info = expert_lib.expert_step(env, expert, st, memory, act_key)
-            move = lambda e: ego_lib.bicycle_step(env.config, e, action)
-            new = env.transition(step_key, st, move, params)[0]
-            new = jax.tree.map(lambda a, b: jnp.where(st.done, a, b), st, new)
-            return (new, memory), info.waiting & ~st.done
-
-        (final, _), waiting = jax.lax.scan(
-            body, (state, expert_lib.initial_memory()), jax.random.split(run_key, num_steps)
-        )
-        return final, jnp.any(waiting)
+        final, trace = expert_lib.drive(env, params, expert, state, run_key, num_steps)
+        return final, jnp.any(trace.live & trace.info.waiting)
 
     final, waited = jax.jit(jax.vmap(episode))(states, run_keys)
     arrived = np.asarray(final.arrived & ~final.crashed & ~final.out_of_road)
