@@ -2,7 +2,7 @@
 of roundabout episodes with the demonstrations' perturbation it arrives above a floor, and the
 vector observation's route preview shows the path it drives.
 
-Over 128 episodes it arrives in 82 % with 4.7 % collisions (README); the floor here is one
+Over 256 episodes it arrives in 85 % with 4 % collisions (README); the floor here is one
 fixed-seed batch of 8, deterministic on one machine, so it catches a regression, not a small
 drift."""
 
