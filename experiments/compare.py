@@ -120,6 +120,9 @@ def run_suite(
         results[method.name] = payload
         if trained:
             loads.append(os.getloadavg()[0])
+        # Each method compiles its own programs and never runs them again: freeing them keeps
+        # a long suite's memory at one method's.
+        jax.clear_caches()
 
     shared = {}
     for h in sorted({method_horizon(b, m) for m in chosen if m.uses_priors}):

@@ -1,7 +1,8 @@
 """The comparison in the lane-graph scenarios: ``experiments.compare --scenario roundabout``
 runs every method of the main suite on the smoke budget from the roundabout's demonstrations
-and reports it as the roundabout's (``test_compare_junction_intersection`` does the same for
-the intersection on its own test worker)."""
+and reports it as the roundabout's. The intersection runs the same code on another map of the
+same ``JunctionEnv``; its budgets are checked here and its pipeline end to end in
+``test_intersection_pipeline``."""
 
 from __future__ import annotations
 
