@@ -82,8 +82,14 @@ def _rebuild(current: Any, value: Any) -> Any:
     return value
 
 
+# Junction settings added after runs were made, with the value that rebuilds those runs' agents
+# (the vector observation had no junction block).
+_BEFORE_ADDED_FIELDS = {"num_conflicts": 0}
+
+
 def load_config(run_dir: Path) -> PipelineConfig:
-    """The pipeline configuration a run was made with (its ``config.json``).
+    """The pipeline configuration a run was made with (its ``config.json``); a junction setting
+    added since the run was made takes the value the run had in effect.
 
     Raises:
         FileNotFoundError: ``run_dir`` has no ``config.json``.
@@ -103,6 +109,8 @@ def load_config(run_dir: Path) -> PipelineConfig:
     scenario = env.get("scenario", "highway") if isinstance(env, dict) else "highway"
     if scenario not in SCENARIOS:
         raise FileValidationError(f"{path} names no known scenario ({scenario!r}).")
+    if scenario != "highway":
+        saved["env"] = {**_BEFORE_ADDED_FIELDS, **env}
     base = preset(saved["preset"], scenario)
     changes = {}
     for f in dataclasses.fields(base):

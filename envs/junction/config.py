@@ -68,6 +68,8 @@ class JunctionConfig:
         ego_history_len: past ego positions kept (BEV channel 1).
         observation: "vector", "bev" or "both".
         num_nearest: vehicles in the vector observation.
+        num_conflicts: foes of the ego's next junction cluster in the vector observation
+            (``envs.junction.conflicts``); 0 leaves the junction block out.
         bev: raster geometry (as the highway's).
         perception_range_m: vision range of the vector observation and passed-cars count, m.
         road_image_resolution_m: resolution of the pre-rendered road images of the BEV, m/px.
@@ -104,6 +106,7 @@ class JunctionConfig:
     ego_history_len: int = 10
     observation: ObservationMode = "vector"
     num_nearest: int = 8
+    num_conflicts: int = 4
     bev: BEVConfig = BEVConfig()
     perception_range_m: float = 50.0
     road_image_resolution_m: float = 0.25
@@ -127,6 +130,7 @@ class JunctionConfig:
             "original's end-of-skill checks)",
         )
         validation.check_choice(owner, "progress_rule", self.progress_rule, PROGRESS_RULES)
+        validation.check_int(owner, "num_conflicts", self.num_conflicts, lo=0, hi=64)
         validation.check_number(owner, "traffic_density", self.traffic_density, lo=0.0, hi=1.0)
         validation.check_number(
             owner,

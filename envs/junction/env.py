@@ -57,6 +57,7 @@ from envs.highway.state import Ego
 from envs.junction import events as events_lib
 from envs.junction import route as route_lib
 from envs.junction.config import JunctionConfig, scenario_params
+from envs.junction.conflicts import conflict_features, conflict_size
 from envs.junction.state import JunctionState
 from envs.lanegraph import bank as bank_lib
 from envs.lanegraph.geometry import lane_heading, lane_pose, lane_project
@@ -121,8 +122,15 @@ class JunctionEnv:
 
     @property
     def vector_size(self) -> int:
-        """Length of the vector observation: the highway's and the route preview."""
-        return EGO_FEATURES + ROUTE_FEATURES + VEHICLE_FEATURES * self.config.num_nearest
+        """Length of the vector observation: the highway's, the route preview and the junction
+        block."""
+        c = self.config
+        return (
+            EGO_FEATURES
+            + ROUTE_FEATURES
+            + conflict_size(c.num_conflicts)
+            + VEHICLE_FEATURES * c.num_nearest
+        )
 
     @property
     def observation_shape(self) -> tuple[int, ...] | dict[str, tuple[int, ...]]:
@@ -411,8 +419,8 @@ class JunctionEnv:
         )
 
     def vector_observation(self, state: JunctionState) -> jax.Array:
-        """Vector observation, float32 of length 7 + 8 + 5 K: the highway's layout on the route,
-        with the route ahead after the ego features.
+        """Vector observation, float32 of length 7 + 8 + (2 + 6 M) + 5 K: the highway's layout
+        on the route, with the route ahead and the junction ahead after the ego features.
 
         Ego features: speed / v_max, heading relative to the lane it is on (rad), lateral offset
         from that lane's centre / lane width, distances to the route road's right and left
@@ -421,8 +429,10 @@ class JunctionEnv:
         (5, 10, 20, 30 m) ahead of the ego's projection, the point's lateral position in the
         ego frame / 10 m (positive to the left), then its heading relative to the ego's (rad).
         A vector observation cannot see the roundabout's bends or a turn at the intersection
-        otherwise. Then the K nearest vehicles as the highway's
-        (``envs.highway.env.vector_observation``).
+        otherwise. Junction ahead (M = ``num_conflicts``; none when 0): the ego's distance to
+        its next conflict cluster and the M foes nearest to theirs
+        (``envs.junction.conflicts.conflict_features``). Then the K nearest vehicles as the
+        highway's (``envs.highway.env.vector_observation``).
         """
         c, bank, m, ego = self.config, self.bank, state.map_id, state.ego
         xy = jnp.stack([ego.x, ego.y])
@@ -451,9 +461,11 @@ class JunctionEnv:
         lateral = -jnp.sin(ego.heading) * dx + jnp.cos(ego.heading) * dy
         turn = heading - ego.heading
         route_feat = jnp.concatenate([lateral / 10.0, jnp.arctan2(jnp.sin(turn), jnp.cos(turn))])
-        return jnp.concatenate(
-            [ego_feat, route_feat, nearest_vehicle_features(c, ego, state.traffic)]
-        ).astype(jnp.float32)
+        parts = [ego_feat, route_feat]
+        if c.num_conflicts:
+            parts.append(conflict_features(self, state, lanes, starts, loc.s))
+        parts.append(nearest_vehicle_features(c, ego, state.traffic))
+        return jnp.concatenate(parts).astype(jnp.float32)
 
 
 def _lane_gain(bank, m, loc, start_xy, xy):

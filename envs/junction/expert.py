@@ -52,6 +52,7 @@ import jax.numpy as jnp
 from envs import ego as ego_lib
 from envs import validation
 from envs.junction import route as route_lib
+from envs.junction.conflicts import foe_clusters, next_cluster
 from envs.lanegraph.geometry import LINE_BROKEN, project_xp, wrap_to_pi
 from envs.lanegraph.traffic_step import junction_view
 from envs.neighbours import FAR_M
@@ -222,21 +223,6 @@ def _lane_gaps(c, traffic, lane, s_ego):
     return ahead[i], traffic.speed[i], behind[j], traffic.speed[j]
 
 
-def _clusters_ahead(tables, m, lanes, starts, front, rear):
-    """The next cluster on the chain: (id or −1, its start in m along the chain, whether the
-    front is in it)."""
-    safe = jnp.maximum(lanes, 0)
-    spans = tables.lane_cluster[m, safe]  # (3, Kc, 2)
-    ids = jnp.where((lanes >= 0)[:, None], tables.lane_cluster_id[m, safe], -1)
-    lo = (spans[..., 0] + starts[:, None]).ravel()
-    hi = (spans[..., 1] + starts[:, None]).ravel()
-    ids = ids.ravel()
-    relevant = (ids >= 0) & (hi > rear)
-    k = jnp.argmin(jnp.where(relevant, lo, FAR_M))
-    has = jnp.any(relevant)
-    return jnp.where(has, ids[k], -1), jnp.where(has, lo[k], FAR_M), has & (lo[k] < front)
-
-
 def _travel_time(v0, distance, accel, v_max):
     """Time (s) to cover ``distance`` m from speed ``v0`` accelerating at ``accel`` up to
     ``v_max`` (m/s, m/s²)."""
@@ -293,8 +279,7 @@ def _must_wait(env, expert, state, nxt, t_in, ego_path, times, impatient):
     only."""
     m, traffic, tables = state.map_id, state.traffic, env.tables
     view = junction_view(traffic, env.bank, tables, m, config=env.traffic_config)
-    chain = jnp.where(nxt >= 0, tables.chain_member[m, 0, jnp.maximum(nxt, 0)], -1)  # (Jc,)
-    foes = jnp.where((chain >= 0)[:, None], tables.cluster_foe[m, jnp.maximum(chain, 0)], -1)
+    foes = foe_clusters(tables, m, nxt)  # (Jc, F)
     # Committed holders (inside their cluster, or too close to stop comfortably) go on; the
     # others stop for the ego once it covers its cluster.
     held = _holder_conflict(env, expert, state, view, foes, ego_path, times)
@@ -455,7 +440,7 @@ def expert_step(
 
     # Junctions.
     front, rear = s_t + front_m, s_t - front_m
-    nxt, lo, entered = _clusters_ahead(env.tables, m, lanes, starts, front, rear)
+    nxt, lo, entered = next_cluster(env.tables, m, lanes, starts, front, rear)
     dist = lo - front - expert.stop_margin_m
     t_in = _travel_time(ego.speed, lo - front, expert.accel_max, desired)
     # The ego's path if it goes now: accelerating at accel_max up to the desired speed.

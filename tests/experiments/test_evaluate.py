@@ -37,6 +37,16 @@ def test_the_command_line_keeps_its_flags_and_defaults(tmp_path, capsys):
     assert "has no config.json" in capsys.readouterr().err
 
 
+def test_a_junction_run_from_before_the_junction_block_loads_without_it(tmp_path):
+    cfg = preset("smoke", "roundabout")
+    saved = canonical(to_jsonable(cfg))
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    assert evaluate.load_config(tmp_path).env.num_conflicts == cfg.env.num_conflicts == 4
+    del saved["env"]["num_conflicts"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    assert evaluate.load_config(tmp_path).env.num_conflicts == 0
+
+
 @pytest.mark.slow
 def test_a_checkpoint_its_final_actors_and_an_exported_policy_evaluate_alike(tmp_path, capsys):
     cfg = preset("smoke")
