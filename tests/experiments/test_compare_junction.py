@@ -1,8 +1,7 @@
 """The comparison in the lane-graph scenarios: ``experiments.compare --scenario roundabout``
-runs every method of the main suite on the smoke budget from the roundabout's demonstrations
-and reports it as the roundabout's. The intersection runs the same code on another map of the
-same ``JunctionEnv``; its budgets are checked here and its pipeline end to end in
-``test_intersection_pipeline``."""
+runs the main suite's methods on the smoke budget from the roundabout's demonstrations and
+reports them as the roundabout's. The intersection runs the same code on other maps of the same
+``JunctionEnv``; its budgets are checked here."""
 
 from __future__ import annotations
 
@@ -25,6 +24,13 @@ def tiny_junction_budget(scenario: str) -> suites.Budget:
     return dataclasses.replace(b, pipeline=pipeline)
 
 
+# One method of each kind whose data or environment the scenario changes: control-space SAC
+# (the plain env), SPiRL (latent skills learnt from the scenario's demonstrations) and ASAP-RL
+# (skills and priors); PPO, Constant-SAC and TaEc-RL run the same code on the highway
+# (``test_compare``).
+JUNCTION_METHODS = ("sac", "spirl", "asap_rl")
+
+
 def check_main_suite(scenario: str, out_dir) -> None:
     b = tiny_junction_budget(scenario)
     assert b.pipeline.scenario == scenario
@@ -32,13 +38,14 @@ def check_main_suite(scenario: str, out_dir) -> None:
         "main",
         b,
         out_dir,
+        methods=[suites.METHODS[name] for name in JUNCTION_METHODS],
         progress=False,
         log=lambda *_: None,
         commands=[f"python -m experiments.compare --scenario {scenario} --suite main"],
         compiler_options=compare.FAST_COMPILE,
     )
     assert payload["scenario"] == scenario and scenario in payload["title"]
-    assert set(payload["methods"]) == set(suites.SUITES["main"])
+    assert set(payload["methods"]) == set(JUNCTION_METHODS) <= set(suites.SUITES["main"])
     steps = {m: v["sim_steps_per_seed"] for m, v in payload["methods"].items()}
     assert len(set(steps.values())) == 1, steps
     for name, v in payload["methods"].items():

@@ -1,11 +1,14 @@
-"""The main job on the lane-graph scenarios: ``python -m experiments.roundabout`` and
-``python -m experiments.intersection`` run every stage of the smoke preset with the junction
-expert, write the highway's outputs, evaluate with ``experiments.evaluate`` and resume as a
-no-op. One scenario per module keeps the two long runs on separate test workers."""
+"""The main job on the lane-graph scenarios: ``python -m experiments.roundabout`` runs every
+stage of the smoke preset with the junction expert, writes the highway's outputs, evaluates
+with ``experiments.evaluate`` and resumes as a no-op. ``experiments.intersection`` is the same
+code on the other maps of the same ``JunctionEnv``: its presets, flags and entry point are
+checked here, its expert and environment in ``tests/envs/junction``."""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -64,6 +67,17 @@ def test_the_roundabout_runs_every_stage_evaluates_and_resumes(tmp_path, capsys)
 
 
 # ------------------------------------------------------------------------- configuration
+
+
+def test_the_intersection_entry_point_runs_the_pipeline_on_the_intersection():
+    def run(*flags):
+        command = [sys.executable, "-m", "experiments.intersection", *flags]
+        return subprocess.run(command, capture_output=True, text=True, timeout=300)
+
+    refused = run("--env.scenario", "roundabout")
+    assert refused.returncode == 2 and "experiments.roundabout" in refused.stderr
+    shown = run("--help")
+    assert shown.returncode == 0 and "--rule-expert.patience-s" in shown.stdout
 
 
 @pytest.mark.parametrize("scenario", ["roundabout", "intersection"])
