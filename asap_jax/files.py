@@ -19,6 +19,7 @@ import json
 import os
 import pickle
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +56,42 @@ def fingerprint(sections: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+# Settings added after files were written: a saved configuration without one behaved as the
+# value recorded here (``register_added_setting``). Each entry: (key, that value, a test of
+# the dict the key belongs in).
+_ADDED_SETTINGS: list[tuple[str, Any, Callable[[dict], bool]]] = []
+
+
+def register_added_setting(key: str, before: Any, applies: Callable[[dict], bool]) -> None:
+    """Declare that ``key`` was added to the configurations for which ``applies(config)`` holds
+    (``config`` the JSON dict the key sits in) and that one saved before it behaved as
+    ``before``: ``config_diff`` then takes a missing ``key`` for ``before`` and
+    ``fill_added_settings`` writes it in."""
+    _ADDED_SETTINGS[:] = [e for e in _ADDED_SETTINGS if e[0] != key]
+    _ADDED_SETTINGS.append((key, before, applies))
+
+
+def _before(saved: dict, key: Any) -> tuple[bool, Any]:
+    for name, before, applies in _ADDED_SETTINGS:
+        if name == key and applies(saved):
+            return True, before
+    return False, None
+
+
+def fill_added_settings(saved: Any) -> Any:
+    """``saved`` (JSON-able) with every registered added setting it lacks set to the value
+    its configuration had in effect (a new object; the input is not changed)."""
+    if isinstance(saved, list):
+        return [fill_added_settings(v) for v in saved]
+    if not isinstance(saved, dict):
+        return saved
+    out = {k: fill_added_settings(v) for k, v in saved.items()}
+    for name, before, applies in _ADDED_SETTINGS:
+        if name not in out and applies(out):
+            out[name] = before
+    return out
+
+
 def config_diff(
     saved: Any,
     current: Any,
@@ -67,13 +104,17 @@ def config_diff(
 
     With ``new_unset_ok``, a setting missing from ``saved`` whose current value is None (a
     setting added since, left at "not set", i.e. the behaviour of the version without it) is
-    not a difference.
+    not a difference. Neither is a missing setting registered with ``register_added_setting``
+    whose current value is the one it was registered with.
     """
     if isinstance(saved, dict) and isinstance(current, dict):
         out = []
         for k in sorted(set(saved) | set(current), key=str):
             name = f"{prefix}.{k}" if prefix else str(k)
             if k not in saved:
+                known, before = _before(saved, k)
+                if known and current[k] == before:
+                    continue
                 if not (new_unset_ok and current[k] is None):
                     out.append(f"{name}: missing in {where}, now {current[k]!r}")
             elif k not in current:

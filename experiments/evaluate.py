@@ -23,7 +23,7 @@ import tyro
 from asap_jax import acting
 from asap_jax import checkpoint as ckpt
 from asap_jax.agents.sac import make_sac
-from asap_jax.files import FileValidationError, read_json
+from asap_jax.files import FileValidationError, fill_added_settings, read_json
 from asap_jax.io import write_json_atomic
 from asap_jax.policy import Policy, actor_template, load_policy, make_policy, save_policy
 from asap_jax.skill_env import SkillEnv
@@ -82,11 +82,6 @@ def _rebuild(current: Any, value: Any) -> Any:
     return value
 
 
-# Junction settings added after runs were made, with the value that rebuilds those runs' agents
-# (the vector observation had no junction block).
-_BEFORE_ADDED_FIELDS = {"num_conflicts": 0}
-
-
 def load_config(run_dir: Path) -> PipelineConfig:
     """The pipeline configuration a run was made with (its ``config.json``); a junction setting
     added since the run was made takes the value the run had in effect.
@@ -102,15 +97,13 @@ def load_config(run_dir: Path) -> PipelineConfig:
             f"{run_dir} has no config.json: is it a run of experiments.highway, "
             ".roundabout or .intersection?"
         )
-    saved = read_json(path, dict)
+    saved = fill_added_settings(read_json(path, dict))
     if saved.get("preset") not in PRESETS:
         raise FileValidationError(f"{path} names no known preset ({saved.get('preset')!r}).")
     env = saved.get("env")
     scenario = env.get("scenario", "highway") if isinstance(env, dict) else "highway"
     if scenario not in SCENARIOS:
         raise FileValidationError(f"{path} names no known scenario ({scenario!r}).")
-    if scenario != "highway":
-        saved["env"] = {**_BEFORE_ADDED_FIELDS, **env}
     base = preset(saved["preset"], scenario)
     changes = {}
     for f in dataclasses.fields(base):

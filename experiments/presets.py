@@ -20,6 +20,7 @@ from typing import Any, Literal
 import envs
 from asap_jax.agents.sac import SACConfig
 from asap_jax.experts import RuleExpertConfig
+from asap_jax.files import register_added_setting
 from asap_jax.priors import ActorPretrainConfig
 from asap_jax.skill_env import REFERENCE_MAX_HORIZON
 from asap_jax.skills import RecoveryConfig
@@ -27,6 +28,13 @@ from asap_jax.training import TrainConfig
 from envs import validation
 from envs.junction.config import JunctionConfig
 from envs.junction.expert import JunctionExpertConfig
+
+# The junction block joined the junction vector observation after runs were made: a saved
+# junction configuration without ``num_conflicts`` had none (resumes and evaluations of such
+# runs rebuild their agents).
+register_added_setting(
+    "num_conflicts", 0, lambda config: config.get("scenario") in ("roundabout", "intersection")
+)
 
 PresetName = Literal["smoke", "cpu", "cpu-bev", "paper"]
 PRESETS: tuple[str, ...] = typing.get_args(PresetName)

@@ -4,8 +4,8 @@ The traffic's yield rule (``envs.lanegraph.traffic_step``) groups the conflict z
 junction into clusters; a vehicle bound for a cluster that crosses, merges into or diverges
 from the ego's next one is a *foe*. The vector observation carries the ego's distance to its
 next cluster and the ``num_conflicts`` foes nearest to theirs, so that a policy sees which of
-the vehicles around it it must let pass (the nearest vehicles alone do not say it: at a
-roundabout entry the queue beside the ego is nearer than the ring traffic it yields to). Every
+the vehicles around it it must let pass (the nearest vehicles alone often do not show them;
+``tests/envs/junction/test_conflicts.py`` counts how often). Every
 feature is physical (positions, speeds, distances to the junction's zones along the map's
 lanes); the traffic's grants, which the expert reads, are not in it.
 """
@@ -48,7 +48,12 @@ def conflict_size(num_conflicts: int) -> int:
 
 
 def next_cluster(
-    tables: Any, m: jax.Array, lanes: jax.Array, starts: jax.Array, front: jax.Array, rear: Any
+    tables: Any,
+    m: jax.Array,
+    lanes: jax.Array,
+    starts: jax.Array,
+    front: jax.Array,
+    rear: jax.Array,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The next cluster on a route chain (``envs.junction.route.route_chain``).
 

@@ -3,6 +3,7 @@ final actors and an exported policy without building a trainer."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -12,7 +13,7 @@ import tyro
 
 from asap_jax import checkpoint as ckpt
 from asap_jax.agents.sac import make_sac
-from asap_jax.files import canonical
+from asap_jax.files import canonical, config_diff
 from asap_jax.policy import actor_template
 from asap_jax.skill_env import SkillEnv
 from experiments import evaluate
@@ -45,6 +46,12 @@ def test_a_junction_run_from_before_the_junction_block_loads_without_it(tmp_path
     del saved["env"]["num_conflicts"]
     (tmp_path / "config.json").write_text(json.dumps(saved))
     assert evaluate.load_config(tmp_path).env.num_conflicts == 0
+    # A resume compares the same way: the old run is the run without the block.
+    without = canonical(to_jsonable(cfg.replace(env=dataclasses.replace(cfg.env, num_conflicts=0))))
+    assert config_diff(saved, without, new_unset_ok=True) == []
+    assert config_diff(saved, canonical(to_jsonable(cfg)), new_unset_ok=True) == [
+        "env.num_conflicts: missing in file, now 4"
+    ]
 
 
 @pytest.mark.slow

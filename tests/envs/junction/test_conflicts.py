@@ -36,6 +36,8 @@ def test_the_block_sits_between_the_route_preview_and_the_nearest_vehicles():
     states = jax.vmap(with_block.reset_state, (0, None))(keys, params)
     full = np.asarray(jax.jit(jax.vmap(with_block.vector_observation))(states))
     bare = np.asarray(jax.jit(jax.vmap(without.vector_observation))(states))
+    block = full[:, START : START + conflict_size(m)]
+    assert np.any(block[:, EGO_CONFLICT_FEATURES] == 1.0)  # a foe is shown at some start
     np.testing.assert_array_equal(np.delete(full, np.s_[START : START + conflict_size(m)], 1), bare)
 
 
