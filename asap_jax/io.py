@@ -7,6 +7,7 @@ metadata and the benchmark scripts alike.
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import json
 import os
 import platform
@@ -142,7 +143,9 @@ def machine_info() -> dict[str, Any]:
         ``platform.processor()``), ``cores`` (``os.cpu_count()``), ``python`` (version),
         ``jax`` (version), ``backend`` (JAX's default backend), ``devices`` (``str`` of each JAX
         device), ``platform`` (``platform.platform()``) and ``load_average`` (the 1-, 5- and
-        15-minute load averages now, or None where the OS has none).
+        15-minute load averages now, or None where the OS has none), and ``packages`` (the
+        installed versions of jaxlib, numpy and scipy, None for one that is not installed: a
+        same-run ratio against a NumPy or SciPy baseline depends on them).
     """
     try:
         load: list[float] | None = [float(x) for x in os.getloadavg()]
@@ -157,4 +160,12 @@ def machine_info() -> dict[str, Any]:
         "devices": [str(d) for d in jax.devices()],
         "platform": platform.platform(),
         "load_average": load,
+        "packages": {name: _version(name) for name in ("jaxlib", "numpy", "scipy")},
     }
+
+
+def _version(distribution: str) -> str | None:
+    try:
+        return importlib.metadata.version(distribution)
+    except importlib.metadata.PackageNotFoundError:
+        return None

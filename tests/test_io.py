@@ -128,7 +128,10 @@ def test_machine_info_has_the_one_schema_and_is_json_able():
         "devices",
         "platform",
         "load_average",
+        "packages",
     }
+    assert info["packages"]["numpy"] == np.__version__
+    assert set(info["packages"]) == {"jaxlib", "numpy", "scipy"}
     assert info["cores"] >= 1
     assert info["jax"] == jax.__version__
     assert info["backend"] == jax.default_backend()

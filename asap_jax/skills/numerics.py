@@ -22,7 +22,7 @@ def cumsum(values: jax.Array) -> jax.Array:
         (n,) running sums, out[i] = Σ_{j ≤ i} values[j].
     """
     n = values.shape[-1]
-    return jnp.sum(values[:, None] * jnp.asarray(np.triu(np.ones((n, n))), values.dtype), axis=0)
+    return values @ jnp.asarray(np.triu(np.ones((n, n))), values.dtype)
 
 
 def safe_sqrt(sq: jax.Array) -> jax.Array:

@@ -269,6 +269,14 @@ def path_coefficients(y_e: ArrayLike, tan_phi_e: ArrayLike, x_e: ArrayLike) -> j
     return jnp.stack([c2, c3])
 
 
+def _gauss_legendre(values: jax.Array) -> jax.Array:
+    # Σ w_i f_i over the last axis (the three nodes), written out: XLA's CPU backend turns a
+    # multiply-and-reduce against a constant vector into a batched dot whose broadcast operand
+    # it materialises, several times slower under vmap and jacfwd than three fused products.
+    w = _GL_WEIGHTS
+    return w[0] * values[..., 0] + w[1] * values[..., 1] + w[2] * values[..., 2]
+
+
 def _path_slope(c2: jax.Array, c3: jax.Array, x: jax.Array) -> jax.Array:
     return x * (2.0 * c2 + 3.0 * c3 * x)
 
@@ -310,23 +318,19 @@ def generate(space: SkillSpace, theta: ArrayLike, v0: ArrayLike, a0: ArrayLike) 
     step = x_e / n
     x_nodes = jnp.arange(n + 1, dtype=dtype) * step
     gl_x = x_nodes[:-1, None] + step * jnp.asarray(_GL_NODES, dtype)[None, :]
-    gl_f = jnp.sqrt(1.0 + _path_slope(c2, c3, gl_x) ** 2)
-    seg_len = step * jnp.sum(gl_f * jnp.asarray(_GL_WEIGHTS, dtype), axis=-1)
+    seg_len = step * _gauss_legendre(jnp.sqrt(1.0 + _path_slope(c2, c3, gl_x) ** 2))
     arc = jnp.concatenate([jnp.zeros((1,), dtype), numerics.cumsum(seg_len)])  # (n + 1,) m
 
     # 4. invert the arc length: pick the interval, interpolate, then one Newton step on the
     # exact arc length inside the interval (quadratic convergence: ~2e-5 m with 16 intervals).
-    idx = jnp.sum(arc[None, 1:-1] < distance[:, None], axis=1)  # (T,) in [0, n - 1]
+    idx = jnp.searchsorted(arc[1:-1], distance, side="left", method="scan")  # (T,) in [0, n - 1]
     arc_lo = arc[idx]
     frac = jnp.clip((distance - arc_lo) / seg_len[idx], 0.0, 1.0)
     x_lo = x_nodes[idx]
     x_guess = x_lo + frac * step
     partial_x = x_lo[:, None] + (x_guess - x_lo)[:, None] * jnp.asarray(_GL_NODES, dtype)[None, :]
-    partial = (x_guess - x_lo) * (
-        jnp.sum(
-            jnp.sqrt(1.0 + _path_slope(c2, c3, partial_x) ** 2) * jnp.asarray(_GL_WEIGHTS, dtype),
-            axis=-1,
-        )
+    partial = (x_guess - x_lo) * _gauss_legendre(
+        jnp.sqrt(1.0 + _path_slope(c2, c3, partial_x) ** 2)
     )
     slope_guess = _path_slope(c2, c3, x_guess)
     x_proj = x_guess + (distance - arc_lo - partial) / jnp.sqrt(1.0 + slope_guess**2)

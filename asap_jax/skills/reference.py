@@ -64,8 +64,12 @@ REFERENCE_HIGH = np.array([4.9, 29.9, 9.9])
 
 # Defaults of the reference-semantics recovery: its lat/yaw are only weakly identifiable from
 # the executed third of the 30-m path, so it gets a fresh Jacobian every LM iteration (two LM
-# iterations per Jacobian raised the mean round-trip L1 cost from 0.002 to 0.006).
-REFERENCE_CONFIG = solver.RecoveryConfig(lm_steps=8, lm_jacobian_every=1)
+# iterations per Jacobian raised the mean round-trip L1 cost from 0.002 to 0.006), a second
+# grid level over v1 and two refined starts (one refined start of a 3 × 3 grid, even with 10
+# iterations, raised the benchmark's mean L1 cost on round trips from 0.048 to 0.063).
+REFERENCE_CONFIG = solver.RecoveryConfig(
+    num_grid_speed=2, num_refine=2, lm_steps=8, lm_jacobian_every=1
+)
 
 
 def _num_path_points(horizon: int) -> int:
@@ -76,18 +80,18 @@ def _num_path_points(horizon: int) -> int:
     return min(full, round(horizon * MAX_STEP_DISTANCE_M / PATH_STEP_M) + 3)
 
 
-def _interp(x: jax.Array, xp: jax.Array, fp: jax.Array) -> jax.Array:
-    """np.interp(x, xp, fp) for increasing xp, by comparing against every knot.
+def _bracket(xp: jax.Array, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """np.interp's bracket of each query x in increasing knots xp: (index j, weight w).
 
-    Equal to np.interp inside [xp[0], xp[-1]] (including x == xp[j]) and clamped outside. The
-    all-pairs comparison avoids the while-loop of a binary search, which is slow to compile and
-    to run under vmap; the bracketing values are then plain gathers.
+    np.interp(x, xp, fp) = fp[j] + w·(fp[j + 1] − fp[j]) for any fp on the same knots, clamped
+    outside [xp[0], xp[-1]]. The search is ``searchsorted``'s fixed-length bisection
+    (⌈log2 n⌉ gathers); under vmap on the CPU it is several times faster than comparing every
+    query with every knot, whose boolean-count reduction XLA vectorises poorly.
     """
     n = xp.shape[0]
-    j = jnp.clip(jnp.sum(xp[None, :] <= x[:, None], axis=1) - 1, 0, n - 2)
-    x_lo, x_hi, f_lo, f_hi = xp[j], xp[j + 1], fp[j], fp[j + 1]
-    w = jnp.clip((x - x_lo) / (x_hi - x_lo), 0.0, 1.0)
-    return f_lo + w * (f_hi - f_lo)
+    j = jnp.clip(jnp.searchsorted(xp, x, side="right", method="scan") - 1, 0, n - 2)
+    x_lo, x_hi = xp[j], xp[j + 1]
+    return j, jnp.clip((x - x_lo) / (x_hi - x_lo), 0.0, 1.0)
 
 
 def generate(
@@ -126,16 +130,20 @@ def generate(
     c3 = (s1 * H - 2.0 * lat_m) / H**3
     c2 = (s1 - 3.0 * c3 * H**2) / (2.0 * H)
 
-    # 3. samples every 0.1 m; yaw from the forward difference, last value repeated.
-    n = _num_path_points(horizon)
-    x = jnp.arange(n, dtype=dtype) * PATH_STEP_M
-    y = x**2 * (c2 + c3 * x)
-    dx, dy = jnp.diff(x), jnp.diff(y)
-    yaw = jnp.rad2deg(jnp.arctan(dy / dx))
-    yaw = jnp.concatenate([yaw, yaw[-1:]])
+    # 3. samples every 0.1 m.
+    def sample_x(i: jax.Array) -> jax.Array:
+        return i.astype(dtype) * PATH_STEP_M
 
-    # 4. cumulative polyline arc length.
-    arc = jnp.concatenate([jnp.zeros((1,), dtype), numerics.cumsum(jnp.hypot(dx, dy))])
+    def path_y(x: jax.Array) -> jax.Array:
+        return x**2 * (c2 + c3 * x)
+
+    n = _num_path_points(horizon)
+    x = sample_x(jnp.arange(n))
+    dx, dy = jnp.diff(x), jnp.diff(path_y(x))
+
+    # 4. cumulative polyline arc length. dx = 0.1 m > 0, so the plain root is safe, and its
+    # derivative is far cheaper under jacfwd than jnp.hypot's guarded one.
+    arc = jnp.concatenate([jnp.zeros((1,), dtype), numerics.cumsum(jnp.sqrt(dx * dx + dy * dy))])
 
     # 5. speed cubic over 3 s with zero end accelerations, distance at the executed steps.
     T = SPEED_HORIZON_S
@@ -148,10 +156,25 @@ def generate(
     inc = jnp.clip(jnp.diff(dist), 0.0, MAX_STEP_DISTANCE_M)
     s = jnp.concatenate([jnp.zeros((1,), dtype), numerics.cumsum(inc)])
 
-    # 7. linear interpolation in arc length (np.interp semantics).
-    px = _interp(s, arc, x)
-    py = _interp(s, arc, y)
-    pyaw = _interp(s, arc, yaw)
+    # 7. linear interpolation in arc length (np.interp semantics) of x, y and the sampled yaw
+    # (forward difference, last value repeated). The two samples bracketing each query are
+    # evaluated where they are instead of gathered from the sample arrays: the same formulas
+    # (equal up to rounding), but a Jacobian then carries tangents of 2·(horizon + 1) samples
+    # instead of n, which makes the batched recovery about 1.5× faster.
+    def sample_yaw(i: jax.Array) -> jax.Array:
+        i = jnp.minimum(i, n - 2)
+        x_a, x_b = sample_x(i), sample_x(i + 1)
+        return jnp.rad2deg(jnp.arctan((path_y(x_b) - path_y(x_a)) / (x_b - x_a)))
+
+    j, w = _bracket(arc, s)
+
+    def lerp(lo: jax.Array, hi: jax.Array) -> jax.Array:
+        return lo + w * (hi - lo)
+
+    x_lo, x_hi = sample_x(j), sample_x(j + 1)
+    px = lerp(x_lo, x_hi)
+    py = lerp(path_y(x_lo), path_y(x_hi))
+    pyaw = lerp(sample_yaw(j), sample_yaw(j + 1))
 
     # 8. speed = forward-difference displacement / 0.1 s, last value repeated.
     ddx, ddy = jnp.diff(px), jnp.diff(py)

@@ -19,12 +19,19 @@ highway traffic tracks (T = 10, float32, 2 shared CPU cores):
   0.25 mm median round-trip error and run ~30× slower than the whole default pipeline.
 * Adam before LM (30 steps on all 21 starts) changes the mean position error by < 0.1 mm on the
   lane changes and traffic tracks at ~15× the cost, so ``adam_steps`` defaults to 0: the
-  starts are ranked by their loss and only the ``num_refine`` best go to LM. Two refined starts
-  instead of one lower the lane-change mean error by ~0.5 mm.
+  starts are ranked by their loss and only the ``num_refine`` best go to LM.
 * Reusing each Jacobian for two LM iterations (``lm_jacobian_every=2``) leaves the paper-
   semantics errors unchanged (lane changes: 5.19 vs 5.20 cm mean) and saves about a third of
   the time (the reference semantics keep one Jacobian per iteration, see
   :data:`asap_jax.skills.reference.REFERENCE_CONFIG`).
+
+On the 10,000 segments of ``python -m benchmarks.recovery``, the starts find the basin and LM
+does the rest: 12 starts (the closed-form one, a 3 × 3 grid over y_e and φ_e, two random) with
+10 LM iterations on the best one reach a lower mean error on every source (lane changes
+5.257 cm, traffic 0.645 cm) than 21 starts (a second grid level over v_e) with 6 iterations on
+the best two (5.264 / 0.648 cm), at 1.4–2× the rate. Against SLSQP on the benchmark's subset of
+300 segments the default is as accurate (1.694 vs 1.695 cm); with 6 iterations it was not
+(1.701 cm, four segments more than 1 mm worse): those segments had not converged.
 
 The problem enters only through an :class:`Objective` of residuals e(u): plain least squares
 (loss Σ e²) or iteratively reweighted least squares for a smoothed L1 loss.
@@ -78,13 +85,13 @@ class RecoveryConfig:
 
     num_grid_lateral: int = 3
     num_grid_heading: int = 3
-    num_grid_speed: int = 2
+    num_grid_speed: int = 1
     num_random_starts: int = 2
     analytic_start: bool = True
     adam_steps: int = 0
     adam_learning_rate: float = 0.05
-    num_refine: int = 2
-    lm_steps: int = 6
+    num_refine: int = 1
+    lm_steps: int = 10
     lm_damping: float = 1e-3
     lm_jacobian_every: int = 2
     heading_weight_m_per_rad: float = 1.0
