@@ -2,7 +2,9 @@
 
 Both simulators step at 10 Hz with random actions. Ours runs ``--steps`` steps of ``num_envs``
 auto-resetting environments (uniform ``[steer, accel]`` in [-1, 1]^2) in one jitted ``lax.scan``;
-the compile time is reported apart. highway-env (if installed: ``pip install -e ".[bench]"``)
+the compile time is reported apart. ``envs.AutoResetWrapper`` draws a reset state for every env
+on every step; ``--reset-pool R`` measures ``envs.PooledAutoResetWrapper`` instead, which draws
+R per step for the whole batch. highway-env (if installed: ``pip install -e ".[bench]"``)
 runs in the same process with ``simulation_frequency = policy_frequency = 10`` and
 ``action_space.sample()`` actions, resetting when an episode ends:
 
@@ -64,6 +66,9 @@ class Args:
     """scan length per measurement"""
     peer_steps: int = 300
     """highway-env steps timed"""
+    reset_pool: int | None = None
+    """reset states drawn per step for the whole batch (``PooledAutoResetWrapper``, at most
+    num_envs); None: one per environment (``AutoResetWrapper``)"""
     out: Path | None = None
     """JSON result file (default: benchmarks/results/env_throughput.json for the highway,
     env_throughput_<scenario>.json otherwise)"""
@@ -73,6 +78,8 @@ class Args:
             raise ValueError(f"--num-envs needs values >= 1, got {self.num_envs}")
         if self.steps < 1 or self.peer_steps < 1:
             raise ValueError("--steps and --peer-steps must be >= 1")
+        if self.reset_pool is not None and self.reset_pool < 1:
+            raise ValueError(f"--reset-pool must be >= 1, got {self.reset_pool}")
 
     @property
     def out_path(self) -> Path:
@@ -82,8 +89,11 @@ class Args:
         return RESULTS / f"env_throughput{suffix}.json"
 
 
-def make_rollout(env, params, num_envs: int, steps: int):
-    wrapped = envs.AutoResetWrapper(env)
+def make_rollout(env, params, num_envs: int, steps: int, reset_pool: int | None = None):
+    if reset_pool is None:
+        wrapped = envs.VmapWrapper(envs.AutoResetWrapper(env))
+    else:
+        wrapped = envs.PooledAutoResetWrapper(env, min(reset_pool, num_envs))
 
     @jax.jit
     def rollout(key):
@@ -95,7 +105,7 @@ def make_rollout(env, params, num_envs: int, steps: int):
         def body(state, k):
             a_key, s_key = jax.random.split(k)
             actions = jax.random.uniform(a_key, (num_envs, 2), minval=-1.0, maxval=1.0)
-            _, state, reward, *_ = jax.vmap(wrapped.step, in_axes=(0, 0, 0, None))(
+            _, state, reward, *_ = wrapped.step(
                 jax.random.split(s_key, num_envs), state, actions, params
             )
             return state, (reward.sum(), state.traffic.valid.sum())
@@ -156,7 +166,7 @@ def main(argv: list[str] | None = None) -> None:
     peer, peer_vehicles = highway_env_steps_per_s(args.scenario, args.peer_steps)
     rows, results = [], []
     for n in args.num_envs:
-        rollout = make_rollout(env, params, n, args.steps)
+        rollout = make_rollout(env, params, n, args.steps, args.reset_pool)
         timing = time_jitted(rollout, jax.random.PRNGKey(1), repeats=3)
         compile_s = timing.compile_s
         mean_vehicles = float(timing.result[1])
@@ -191,6 +201,7 @@ def main(argv: list[str] | None = None) -> None:
             max_vehicles=int(state.traffic.valid.shape[-1]),
             vehicles_per_env=vehicles,
             steps=args.steps,
+            reset_pool=args.reset_pool,
             highway_env_id=PEERS[args.scenario][0],
             highway_env_config=peer_config(args.scenario),
             highway_env_steps_per_s=peer,

@@ -29,7 +29,7 @@ from envs.junction.config import JunctionConfig
 from envs.junction.env import JunctionEnv
 from envs.road import Road
 from envs.types import SceneEnv
-from envs.wrappers import AutoResetWrapper, VmapWrapper, Wrapper
+from envs.wrappers import AutoResetWrapper, PooledAutoResetWrapper, VmapWrapper, Wrapper
 
 __all__ = [
     "AutoResetWrapper",
@@ -41,6 +41,7 @@ __all__ = [
     "HighwayEnv",
     "JunctionConfig",
     "JunctionEnv",
+    "PooledAutoResetWrapper",
     "Road",
     "SceneEnv",
     "Traffic",
