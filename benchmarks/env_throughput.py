@@ -3,10 +3,12 @@
 Both simulators step at 10 Hz with random actions. Ours runs ``--steps`` steps of ``num_envs``
 auto-resetting environments (uniform ``[steer, accel]`` in [-1, 1]^2) in one jitted ``lax.scan``;
 the compile time is reported apart. ``envs.AutoResetWrapper`` draws a reset state for every env
-on every step; ``--reset-pool R`` measures ``envs.PooledAutoResetWrapper`` instead, which draws
-R per step for the whole batch. highway-env (if installed: ``pip install -e ".[bench]"``)
-runs in the same process with ``simulation_frequency = policy_frequency = 10`` and
-``action_space.sample()`` actions, resetting when an episode ends:
+on every step; ``--reset-pool R ...`` also measures ``envs.PooledAutoResetWrapper``, which draws R
+per step for the whole batch, each pool size timed in turn with the per-env wrapper in the same
+process (this machine's rates move between processes more than between these variants).
+highway-env (if installed: ``pip install -e ".[bench]"``) runs in the same process with
+``simulation_frequency = policy_frequency = 10`` and ``action_space.sample()`` actions,
+resetting when an episode ends:
 
 * ``--scenario highway`` (default): ``highway-v0`` with 50 vehicles, 4 lanes and
   ``ContinuousAction`` against ours with 4 lanes, ≥ 50 vehicles; results in
@@ -35,7 +37,7 @@ import jax
 import tyro
 
 import envs
-from benchmarks.common import print_table, time_jitted, write_result
+from benchmarks.common import print_table, write_result
 
 # 4 lanes, 400 m of spawn range at density 0.33: 51 vehicles per environment.
 SCENE = dict(lane_counts=(4,), spawn_range_m=400.0, traffic_density=0.33, max_vehicles=64)
@@ -66,9 +68,11 @@ class Args:
     """scan length per measurement"""
     peer_steps: int = 300
     """highway-env steps timed"""
-    reset_pool: int | None = None
-    """reset states drawn per step for the whole batch (``PooledAutoResetWrapper``, at most
-    num_envs); None: one per environment (``AutoResetWrapper``)"""
+    reset_pool: tuple[int, ...] = ()
+    """pool sizes R (reset states drawn per step for the whole batch, at most num_envs) of
+    ``PooledAutoResetWrapper`` rows beside the per-env ``AutoResetWrapper`` rows"""
+    repeats: int = 3
+    """timed rounds; in each, every variant runs once (the best round counts)"""
     out: Path | None = None
     """JSON result file (default: benchmarks/results/env_throughput.json for the highway,
     env_throughput_<scenario>.json otherwise)"""
@@ -78,8 +82,11 @@ class Args:
             raise ValueError(f"--num-envs needs values >= 1, got {self.num_envs}")
         if self.steps < 1 or self.peer_steps < 1:
             raise ValueError("--steps and --peer-steps must be >= 1")
-        if self.reset_pool is not None and self.reset_pool < 1:
-            raise ValueError(f"--reset-pool must be >= 1, got {self.reset_pool}")
+        if any(r < 1 for r in self.reset_pool) or self.repeats < 1:
+            raise ValueError(
+                f"--reset-pool values and --repeats must be >= 1, got {self.reset_pool} and "
+                f"{self.repeats}"
+            )
 
     @property
     def out_path(self) -> Path:
@@ -166,30 +173,50 @@ def main(argv: list[str] | None = None) -> None:
     peer, peer_vehicles = highway_env_steps_per_s(args.scenario, args.peer_steps)
     rows, results = [], []
     for n in args.num_envs:
-        rollout = make_rollout(env, params, n, args.steps, args.reset_pool)
-        timing = time_jitted(rollout, jax.random.PRNGKey(1), repeats=3)
-        compile_s = timing.compile_s
-        mean_vehicles = float(timing.result[1])
-        sps = n * args.steps / timing.run_s_min
-        ratio = sps / peer if peer else None
-        ratio_s = (f"{ratio:,.0f}x" if ratio >= 10 else f"{ratio:,.2f}x") if ratio else "n/a"
-        rows.append([n, mean_vehicles, f"{compile_s:.1f}", sps, ratio_s])
-        results.append(
-            dict(
-                num_envs=n,
-                steps_per_s=sps,
-                compile_s=compile_s,
-                mean_vehicles_per_env=mean_vehicles,
-                ratio_to_highway_env=ratio,
+        variants = {"per env": None, **{f"pool {r}": min(r, n) for r in args.reset_pool}}
+        key = jax.random.PRNGKey(1)
+        compiled, compile_s, best, mean_vehicles = {}, {}, {}, {}
+        for label, pool in variants.items():
+            start = time.perf_counter()
+            compiled[label] = make_rollout(env, params, n, args.steps, pool).lower(key).compile()
+            compile_s[label] = time.perf_counter() - start
+            mean_vehicles[label] = float(jax.block_until_ready(compiled[label](key))[1])
+            best[label] = float("inf")
+        for _ in range(args.repeats):
+            for label, program in compiled.items():
+                start = time.perf_counter()
+                jax.block_until_ready(program(key))
+                best[label] = min(best[label], time.perf_counter() - start)
+        for label, pool in variants.items():
+            sps = n * args.steps / best[label]
+            ratio = sps / peer if peer else None
+            ratio_s = (f"{ratio:,.0f}x" if ratio >= 10 else f"{ratio:,.2f}x") if ratio else "n/a"
+            rows.append([n, label, mean_vehicles[label], f"{compile_s[label]:.1f}", sps, ratio_s])
+            results.append(
+                dict(
+                    num_envs=n,
+                    reset="per_env" if pool is None else "pool",
+                    reset_pool=pool,
+                    steps_per_s=sps,
+                    compile_s=compile_s[label],
+                    mean_vehicles_per_env=mean_vehicles[label],
+                    ratio_to_highway_env=ratio,
+                )
             )
-        )
     if peer:
         rows.append(
-            [f"highway-env {PEERS[args.scenario][0]} (1 process)", peer_vehicles, "-", peer, "1x"]
+            [
+                f"highway-env {PEERS[args.scenario][0]} (1 process)",
+                "on end",
+                peer_vehicles,
+                "-",
+                peer,
+                "1x",
+            ]
         )
     print_table(
         f"{args.scenario.capitalize()} simulation steps/s (10 Hz, random actions)",
-        ["num_envs", "vehicles/env", "compile s", "sim steps/s", "vs highway-env"],
+        ["num_envs", "reset", "vehicles/env", "compile s", "sim steps/s", "vs highway-env"],
         rows,
     )
     write_result(
@@ -201,7 +228,8 @@ def main(argv: list[str] | None = None) -> None:
             max_vehicles=int(state.traffic.valid.shape[-1]),
             vehicles_per_env=vehicles,
             steps=args.steps,
-            reset_pool=args.reset_pool,
+            reset_pool=list(args.reset_pool),
+            repeats=args.repeats,
             highway_env_id=PEERS[args.scenario][0],
             highway_env_config=peer_config(args.scenario),
             highway_env_steps_per_s=peer,
