@@ -20,6 +20,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from envs import validation
 from envs.highway.state import Ego, EnvState
 
 
@@ -148,101 +149,6 @@ class AutoResetWrapper(Wrapper):
         return new_obs, new_state, reward, terminated, truncated, info
 
 
-class PooledAutoResetWrapper(Wrapper):
-    """Batched auto-reset from a small pool of reset states drawn once per step.
-
-    Steps a batch of B environments like :class:`VmapWrapper` and restarts finished episodes
-    like :class:`AutoResetWrapper` (same outputs and ``info`` keys), but draws only
-    ``num_resets`` = R new episode states per step for the whole batch instead of one per
-    environment (as EnvPool and Craftax's optimistic reset do): the k-th environment, in batch
-    order, whose episode ended on this step starts from pool state k mod R. Under vmap
-    ``AutoResetWrapper`` draws and observes B reset states on every step, whether or not an
-    episode ended, which is a large share of a cheap step; here it is R of each.
-
-    Pool state k is ``env.reset_state`` of environment k's reset key (the second half of
-    ``jax.random.split`` of its step key, as ``AutoResetWrapper`` splits it), so the result is a
-    pure function of the keys. When more than R episodes end on one step, some of them start
-    from the same state; they then diverge with their own keys and actions. Choose R at least
-    the number of episodes that end per step (B / mean episode length), more where episodes
-    end together, e.g. at a shared time limit.
-
-    Args:
-        env: the per-environment environment (not batched).
-        num_resets: R >= 1, reset states drawn per step; at most the batch size.
-    """
-
-    def __init__(self, env: Any, num_resets: int):
-        super().__init__(env)
-        if isinstance(num_resets, bool) or not isinstance(num_resets, int) or num_resets < 1:
-            raise ValueError(
-                f"PooledAutoResetWrapper: num_resets must be an int >= 1 (reset states drawn "
-                f"per step), got {num_resets!r}."
-            )
-        self.num_resets = num_resets
-
-    def reset(self, key, params):
-        """Start B episodes from B keys. Returns ``(obs, state)`` with a leading axis B."""
-        return jax.vmap(self.env.reset, in_axes=(0, None))(key, params)
-
-    def reset_state(self, key, params):
-        """B new episodes' states from B keys, without the observations."""
-        return jax.vmap(self.env.reset_state, in_axes=(0, None))(key, params)
-
-    def observe(self, state, params):
-        """The observations of B states."""
-        return jax.vmap(self.env.observe, in_axes=(0, None))(state, params)
-
-    def scene(self, state):
-        """The B scenes of B states, as one state pytree with a leading axis B."""
-        return jax.vmap(self.env.scene)(state)
-
-    def step(self, key, state, action, params):
-        """One step of B environments, then restarts from the pool where an episode ended.
-
-        Args:
-            key: (B,) keys (or (B, 2) raw keys), one per environment.
-            state: B states (leading axis B).
-            action: (B, action_size) actions.
-            params: shared environment parameters.
-
-        Returns:
-            ``(obs, state, reward, terminated, truncated, info)`` with a leading axis B, as
-            ``VmapWrapper(AutoResetWrapper(env)).step`` returns them.
-        """
-        batch = jax.tree_util.tree_leaves(state)[0].shape[0]
-        if self.num_resets > batch:
-            raise ValueError(
-                f"PooledAutoResetWrapper: num_resets={self.num_resets} exceeds the batch of "
-                f"{batch} environments; use at most {batch}."
-            )
-        step_key, reset_key = jax.vmap(jax.random.split, out_axes=1)(key)
-        obs, next_state, reward, terminated, truncated, info = jax.vmap(
-            self.env.step, in_axes=(0, 0, 0, None)
-        )(step_key, state, action, params)
-        done = terminated | truncated
-        pool = jax.vmap(self.env.reset_state, in_axes=(0, None))(
-            reset_key[: self.num_resets], params
-        )
-        pool_obs = jax.vmap(self.env.observe, in_axes=(0, None))(pool, params)
-        slot = jnp.mod(jnp.cumsum(done.astype(jnp.int32)) - 1, self.num_resets)
-        restart = jax.tree_util.tree_map(lambda leaf: leaf[slot], (pool, pool_obs))
-        new_state = _select_batch(done, restart[0], next_state)
-        new_obs = _select_batch(done, restart[1], obs)
-        info = dict(info, final_observation=obs)
-        if hasattr(self.env, "scene"):
-            info["scene"] = jax.vmap(self.env.scene)(next_state)
-        return new_obs, new_state, reward, terminated, truncated, info
-
-
-def _select_batch(pred: jax.Array, on_true: Any, on_false: Any) -> Any:
-    """Per-row select of two batched pytrees by a (B,) predicate."""
-
-    def pick(a, b):
-        return jnp.where(pred.reshape(pred.shape + (1,) * (a.ndim - 1)), a, b)
-
-    return jax.tree_util.tree_map(pick, on_true, on_false)
-
-
 class VmapWrapper(Wrapper):
     """Batches ``reset``, ``step``, ``observe`` and ``scene`` over a leading axis.
 
@@ -265,3 +171,76 @@ class VmapWrapper(Wrapper):
     def scene(self, state):
         """The B highway scenes of B states, as one ``EnvState`` with a leading axis B."""
         return jax.vmap(self.env.scene)(state)
+
+
+class PooledAutoResetWrapper(VmapWrapper):
+    """Batched auto-reset from a small pool of reset states drawn once per step.
+
+    A :class:`VmapWrapper` (batched ``reset``, ``observe`` and ``scene``) whose ``step``
+    restarts finished episodes
+    like :class:`AutoResetWrapper` (same outputs and ``info`` keys), but draws only
+    ``num_resets`` = R new episode states per step for the whole batch instead of one per
+    environment (as EnvPool and Craftax's optimistic reset do): the k-th environment, in batch
+    order, whose episode ended on this step starts from pool state k mod R. Under vmap
+    ``AutoResetWrapper`` draws and observes B reset states on every step, whether or not an
+    episode ended, which is a large share of a cheap step; here it is R of each.
+
+    Pool state k is ``env.reset_state`` of environment k's reset key (the second half of
+    ``jax.random.split`` of its step key, as ``AutoResetWrapper`` splits it), so the result is a
+    pure function of the keys. When more than R episodes end on one step, some of them start
+    from the same state; they then diverge with their own keys and actions. Choose R at least
+    the number of episodes that end per step (B / mean episode length), more where episodes
+    end together, e.g. at a shared time limit.
+
+    Args:
+        env: the per-environment environment (not batched).
+        num_resets: R >= 1, reset states drawn per step; at most the batch size.
+    """
+
+    def __init__(self, env: Any, num_resets: int):
+        super().__init__(env)
+        self.num_resets = validation.check_int(
+            "PooledAutoResetWrapper", "num_resets", num_resets, lo=1
+        )
+
+    def step(self, key, state, action, params):
+        """One step of B environments, then restarts from the pool where an episode ended.
+
+        Args:
+            key: (B,) keys (or (B, 2) raw keys), one per environment.
+            state: B states (leading axis B).
+            action: (B, action_size) actions.
+            params: shared environment parameters.
+
+        Returns:
+            ``(obs, state, reward, terminated, truncated, info)`` with a leading axis B, as
+            ``VmapWrapper(AutoResetWrapper(env)).step`` returns them.
+        """
+        batch = jax.tree_util.tree_leaves(state)[0].shape[0]
+        if jnp.shape(key)[:1] != (batch,):
+            raise ValueError(
+                f"PooledAutoResetWrapper.step takes one key per environment, a leading axis of "
+                f"{batch}; got keys of shape {jnp.shape(key)}."
+            )
+        if self.num_resets > batch:
+            raise ValueError(
+                f"PooledAutoResetWrapper: num_resets={self.num_resets} exceeds the batch of "
+                f"{batch} environments; use at most {batch}."
+            )
+        step_key, reset_key = jax.vmap(jax.random.split, out_axes=1)(key)
+        obs, next_state, reward, terminated, truncated, info = jax.vmap(
+            self.env.step, in_axes=(0, 0, 0, None)
+        )(step_key, state, action, params)
+        done = terminated | truncated
+        pool = jax.vmap(self.env.reset_state, in_axes=(0, None))(
+            reset_key[: self.num_resets], params
+        )
+        pool_obs = jax.vmap(self.env.observe, in_axes=(0, None))(pool, params)
+        slot = jnp.mod(jnp.cumsum(done.astype(jnp.int32)) - 1, self.num_resets)
+        restart = jax.tree_util.tree_map(lambda leaf: leaf[slot], (pool, pool_obs))
+        new_state = jax.vmap(_select)(done, restart[0], next_state)
+        new_obs = jax.vmap(_select)(done, restart[1], obs)
+        info = dict(info, final_observation=obs)
+        if hasattr(self.env, "scene"):
+            info["scene"] = jax.vmap(self.env.scene)(next_state)
+        return new_obs, new_state, reward, terminated, truncated, info

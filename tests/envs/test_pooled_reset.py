@@ -87,8 +87,16 @@ def test_a_pool_as_large_as_the_batch_never_repeats_a_start(setup):
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
 def test_bad_pool_sizes_are_refused(bad):
     env, _ = envs.make("highway", **TINY)
-    with pytest.raises(ValueError, match="num_resets must be an int >= 1"):
+    with pytest.raises(
+        ValueError, match=r"PooledAutoResetWrapper.num_resets must be an integer >= 1"
+    ):
         envs.PooledAutoResetWrapper(env, bad)
+
+
+def test_keys_without_one_per_environment_are_refused(setup):
+    env, params, wrapped, state, actions, _, _ = setup
+    with pytest.raises(ValueError, match=f"one key per environment, a leading axis of {BATCH}"):
+        wrapped.step(jax.random.PRNGKey(0), state, actions, params)
 
 
 def test_a_pool_larger_than_the_batch_is_refused(setup):
