@@ -31,7 +31,8 @@ does the rest: 12 starts (the closed-form one, a 3 × 3 grid over y_e and φ_e, 
 5.257 cm, traffic 0.645 cm) than 21 starts (a second grid level over v_e) with 6 iterations on
 the best two (5.264 / 0.648 cm), at 1.4–2× the rate. Against SLSQP on the benchmark's subset of
 300 segments the default is as accurate (1.694 vs 1.695 cm); with 6 iterations it was not
-(1.701 cm, four segments more than 1 mm worse): those segments had not converged.
+(1.701 cm, four segments more than 1 mm worse): those segments had not converged. At
+``--seed 1`` it is 9 µm worse (1.8658 vs 1.8649 cm), from one segment in a worse local minimum.
 
 The problem enters only through an :class:`Objective` of residuals e(u): plain least squares
 (loss Σ e²) or iteratively reweighted least squares for a smoothed L1 loss.
