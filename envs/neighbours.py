@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.road import Road
+from envs.sorting import stable_argsort
 
 FAR_M = 1e4  # m, stands for "no vehicle": beyond any road length
 
@@ -38,7 +39,8 @@ class LaneLinks(NamedTuple):
     """Per-lane "next occupant" links over the vehicles sorted by longitudinal position.
 
     With the order fixed once per step, the leader of any vehicle in any lane is one gather away:
-    O(M L) work after one O(M log M) sort, instead of an O(M² L) pairwise table.
+    O(M L) work after one stable sort (``envs.sorting.stable_argsort``), instead of an O(M² L)
+    pairwise table.
 
     Attributes:
         order: (M,) vehicle indices by increasing s (absent vehicles last).
@@ -56,10 +58,7 @@ class LaneLinks(NamedTuple):
 
 def sort_by_position(s: jax.Array, present: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(order, rank)`` of vehicles by increasing ``s`` (m); absent vehicles go last."""
-    m = s.shape[0]
-    order = jnp.argsort(jnp.where(present, s, jnp.inf), stable=True).astype(jnp.int32)
-    rank = jnp.zeros((m,), jnp.int32).at[order].set(jnp.arange(m, dtype=jnp.int32))
-    return order, rank
+    return stable_argsort(jnp.where(present, s, jnp.inf))
 
 
 def lane_links(order: jax.Array, rank: jax.Array, occupied: jax.Array) -> LaneLinks:

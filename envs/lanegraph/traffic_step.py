@@ -67,6 +67,7 @@ from envs.lanegraph.traffic import (
 )
 from envs.lanegraph.traffic_tables import TrafficTables
 from envs.neighbours import FAR_M
+from envs.sorting import stable_argsort
 from envs.traffic import idm_from_params, mobil_accepts
 
 CREEP_SPEED = 1.4  # m/s, lateral motion of a standing vehicle as if it crept at 5 km/h
@@ -103,8 +104,7 @@ def lane_key(lane: jax.Array, s: jax.Array) -> jax.Array:
 def _scene(lane, s, veh, ok, num_lanes: int) -> LaneScene:
     e = lane.shape[0]
     key = jnp.where(ok, lane_key(lane, s), KEY_INVALID)
-    order = jnp.argsort(key).astype(jnp.int32)
-    rank = jnp.zeros((e,), jnp.int32).at[order].set(jnp.arange(e, dtype=jnp.int32))
+    order, rank = stable_argsort(key)
     sl, sok = lane[order], ok[order]
     safe_lane = jnp.where(sok, sl, num_lanes)
     first = (
