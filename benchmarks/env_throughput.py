@@ -4,7 +4,8 @@ Both simulators step at 10 Hz with random actions. Ours runs ``--steps`` steps o
 auto-resetting environments (uniform ``[steer, accel]`` in [-1, 1]^2) in one jitted ``lax.scan``;
 the compile time is reported apart. ``envs.AutoResetWrapper`` draws a reset state for every env
 on every step; ``--reset-pool R ...`` also measures ``envs.PooledAutoResetWrapper``, which draws R
-per step for the whole batch, each pool size timed in turn with the per-env wrapper in the same
+per step for the whole batch, and ``--plain`` the bare step (no reset: ended envs step on, the
+simulator's own cost). Every variant is timed in turn with the per-env wrapper in the same
 process (this machine's rates move between processes more than between these variants).
 highway-env (if installed: ``pip install -e ".[bench]"``) runs in the same process with
 ``simulation_frequency = policy_frequency = 10`` and ``action_space.sample()`` actions,
@@ -68,6 +69,9 @@ class Args:
     """scan length per measurement"""
     peer_steps: int = 300
     """highway-env steps timed"""
+    plain: bool = False
+    """also time the bare step (``envs.VmapWrapper(env)``, no auto-reset: ended envs step on),
+    the simulator's own cost"""
     reset_pool: tuple[int, ...] = ()
     """pool sizes R (reset states drawn per step for the whole batch, at most num_envs) of
     ``PooledAutoResetWrapper`` rows beside the per-env ``AutoResetWrapper`` rows"""
@@ -96,11 +100,15 @@ class Args:
         return RESULTS / f"env_throughput{suffix}.json"
 
 
-def make_rollout(env, params, num_envs: int, steps: int, reset_pool: int | None = None):
-    if reset_pool is None:
+def make_rollout(env, params, num_envs: int, steps: int, reset: str | int = "per_env"):
+    """A jitted rollout of ``steps`` batch steps; ``reset``: ``"plain"`` (the bare step, ended
+    envs step on), ``"per_env"`` (``AutoResetWrapper``) or a pool size R."""
+    if reset == "plain":
+        wrapped = envs.VmapWrapper(env)
+    elif reset == "per_env":
         wrapped = envs.VmapWrapper(envs.AutoResetWrapper(env))
     else:
-        wrapped = envs.PooledAutoResetWrapper(env, min(reset_pool, num_envs))
+        wrapped = envs.PooledAutoResetWrapper(env, min(reset, num_envs))
 
     @jax.jit
     def rollout(key):
@@ -173,12 +181,13 @@ def main(argv: list[str] | None = None) -> None:
     peer, peer_vehicles = highway_env_steps_per_s(args.scenario, args.peer_steps)
     rows, results = [], []
     for n in args.num_envs:
-        variants = {"per env": None, **{f"pool {r}": min(r, n) for r in args.reset_pool}}
+        variants = {"plain": "plain"} if args.plain else {}
+        variants |= {"per env": "per_env", **{f"pool {r}": min(r, n) for r in args.reset_pool}}
         key = jax.random.PRNGKey(1)
         compiled, compile_s, best, mean_vehicles = {}, {}, {}, {}
-        for label, pool in variants.items():
+        for label, reset in variants.items():
             start = time.perf_counter()
-            compiled[label] = make_rollout(env, params, n, args.steps, pool).lower(key).compile()
+            compiled[label] = make_rollout(env, params, n, args.steps, reset).lower(key).compile()
             compile_s[label] = time.perf_counter() - start
             mean_vehicles[label] = float(jax.block_until_ready(compiled[label](key))[1])
             best[label] = float("inf")
@@ -187,7 +196,7 @@ def main(argv: list[str] | None = None) -> None:
                 start = time.perf_counter()
                 jax.block_until_ready(program(key))
                 best[label] = min(best[label], time.perf_counter() - start)
-        for label, pool in variants.items():
+        for label, reset in variants.items():
             sps = n * args.steps / best[label]
             ratio = sps / peer if peer else None
             ratio_s = (f"{ratio:,.0f}x" if ratio >= 10 else f"{ratio:,.2f}x") if ratio else "n/a"
@@ -195,8 +204,8 @@ def main(argv: list[str] | None = None) -> None:
             results.append(
                 dict(
                     num_envs=n,
-                    reset="per_env" if pool is None else "pool",
-                    reset_pool=pool,
+                    reset=reset if isinstance(reset, str) else "pool",
+                    reset_pool=None if isinstance(reset, str) else reset,
                     steps_per_s=sps,
                     compile_s=compile_s[label],
                     mean_vehicles_per_env=mean_vehicles[label],
@@ -228,6 +237,7 @@ def main(argv: list[str] | None = None) -> None:
             max_vehicles=int(state.traffic.valid.shape[-1]),
             vehicles_per_env=vehicles,
             steps=args.steps,
+            plain=args.plain,
             reset_pool=list(args.reset_pool),
             repeats=args.repeats,
             highway_env_id=PEERS[args.scenario][0],

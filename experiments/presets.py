@@ -318,9 +318,10 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
     ``paper``: the paper's setting, meant for a GPU: 200 × 200 × 5 BEV, the paper's networks, the
     original's 10-block highway, batch 128, 3 seeds. The other presets replace parts of it.
     ``cpu``: the whole pipeline on a 2-core CPU in well under an hour: vector observations and
-    an MLP (SAC on the BEV is compute-bound on a CPU: about 1 update/s), a 3-block road (about
-    250 m, the first 200 m with dense traffic), the time limit as a terminal (as the original;
-    the vector observation carries the remaining time), 512 perturbed rule-expert episodes.
+    128-128 MLPs (SAC on the BEV is compute-bound on a CPU: about 1 update/s), a 3-block road
+    (about 250 m, the first 200 m with dense traffic), the time limit as a terminal (as the
+    original; the vector observation carries the remaining time), 512 perturbed rule-expert
+    episodes.
     ``cpu-bev``: the ``cpu`` preset learning from the paper's observation on a CPU: the 5-channel
     BEV of the same 100 m × 100 m at 64 × 64 (1.5625 m/px), the ``patch`` networks (one
     space-to-depth encoder shared by actor and critics, critic gradient only), scene replay,
@@ -374,8 +375,12 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
             demo_max_steps=1000,
             rule_expert=RuleExpertConfig(noise_std=0.2),
             actor_pretrain=ActorPretrainConfig(epochs=60),
-            critic_train=critic_train_like(cpu_train),
-            sac=SACConfig(),
+            # 40 chunks of about a second each: a checkpoint every 5 saves 13 s of writes.
+            critic_train=critic_train_like(cpu_train, checkpoint_every_chunks=5),
+            # 128-wide MLPs take half the update time of 256-wide ones at the same metrics
+            # within the seeds' spread (README: the pipeline's speed), and the SAC updates
+            # are most of the RL stage on a CPU.
+            sac=SACConfig(hidden_sizes=(128, 128)),
             train=cpu_train,
             eval_max_decisions=150,
         )
