@@ -12,8 +12,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-# Counting beats the sort on a 2-core CPU up to about this many elements (measured at
-# 48 scenes: 58 µs against 342 µs at 65 elements, 1.46 ms against 1.74 ms at 257; even at 513).
+# Counting beats the sort on a 2-core CPU up to about this many elements (measured under vmap:
+# 48 scenes of 65 elements 58 µs against 342 µs, of 257 elements 1.46 ms against 1.74 ms; 16
+# scenes of 513 elements 1.44 ms against 1.39 ms).
 PAIRWISE_MAX_SIZE = 256
 
 

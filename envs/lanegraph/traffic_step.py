@@ -4,8 +4,9 @@
 ``jax.vmap``). In order:
 
 1. **Scene.** Every vehicle is entered in a list sorted by (lane, s): on its lane, and during a
-   lane change also on the lane it is leaving; the ego on the lanes its body overlaps. One argsort
-   gives every leader and first-in-line query as a gather or a binary search (no N × N table).
+   lane change also on the lane it is leaving; the ego on the lanes its body overlaps. One stable
+   sort (``envs.sorting.stable_argsort``) gives every leader and first-in-line query as a gather
+   or a binary search (no N × N table of leaders).
 2. **Leaders** (bumper gaps): the next entry on the own lane, else the first one on the next two
    route lanes; at a diverge also the first vehicle on the other branches while it is still in
    the diverge zone, and, inside one, the vehicles ahead on the sibling lanes.
