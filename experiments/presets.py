@@ -375,7 +375,8 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
             demo_max_steps=1000,
             rule_expert=RuleExpertConfig(noise_std=0.2),
             actor_pretrain=ActorPretrainConfig(epochs=60),
-            # 40 chunks of about a second each: a checkpoint every 5 saves 13 s of writes.
+            # 40 chunks of about a second each: a checkpoint every 5 instead of every one cut
+            # the stage's time outside its chunks and compile from 14.7 s to 5.8 s.
             critic_train=critic_train_like(cpu_train, checkpoint_every_chunks=5),
             # 128-wide MLPs take half the update time of 256-wide ones at the same metrics
             # within the seeds' spread (README: the pipeline's speed), and the SAC updates
