@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Literal
 
 import jax
+import numpy as np
 import tyro
 
 import envs
@@ -72,6 +73,10 @@ class Args:
     plain: bool = False
     """also time the bare step (``envs.VmapWrapper(env)``, no auto-reset: ended envs step on),
     the simulator's own cost"""
+    bandwidth: bool = False
+    """also report the bytes one batch step reads and writes (XLA's cost analysis of the
+    compiled step) and the rate they reach at the measured speed, against this machine's
+    memory copy rate"""
     reset_pool: tuple[int, ...] = ()
     """pool sizes R (reset states drawn per step for the whole batch, at most num_envs) of
     ``PooledAutoResetWrapper`` rows beside the per-env ``AutoResetWrapper`` rows"""
@@ -100,15 +105,47 @@ class Args:
         return RESULTS / f"env_throughput{suffix}.json"
 
 
-def make_rollout(env, params, num_envs: int, steps: int, reset: str | int = "per_env"):
-    """A jitted rollout of ``steps`` batch steps; ``reset``: ``"plain"`` (the bare step, ended
-    envs step on), ``"per_env"`` (``AutoResetWrapper``) or a pool size R."""
+def batch_env(env, num_envs: int, reset: str | int):
+    """``env`` batched: ``"plain"`` (the bare step, ended envs step on), ``"per_env"``
+    (``AutoResetWrapper``) or a pool size R (``PooledAutoResetWrapper``)."""
     if reset == "plain":
-        wrapped = envs.VmapWrapper(env)
-    elif reset == "per_env":
-        wrapped = envs.VmapWrapper(envs.AutoResetWrapper(env))
-    else:
-        wrapped = envs.PooledAutoResetWrapper(env, min(reset, num_envs))
+        return envs.VmapWrapper(env)
+    if reset == "per_env":
+        return envs.VmapWrapper(envs.AutoResetWrapper(env))
+    return envs.PooledAutoResetWrapper(env, min(reset, num_envs))
+
+
+def step_bytes(env, params, num_envs: int, reset: str | int) -> tuple[float, int]:
+    """(bytes one compiled batch step reads and writes by XLA's cost analysis, bytes of the
+    batch's state). The cost analysis adds up every operation's operands and results, so it
+    counts intermediates that stay in cache too: an upper bound on the memory traffic."""
+    wrapped = batch_env(env, num_envs, reset)
+    _, state = jax.vmap(env.reset, in_axes=(0, None))(
+        jax.random.split(jax.random.PRNGKey(0), num_envs), params
+    )
+    keys = jax.random.split(jax.random.PRNGKey(1), num_envs)
+    actions = jax.numpy.zeros((num_envs, 2), jax.numpy.float32)
+    step = jax.jit(lambda k, s, a: wrapped.step(k, s, a, params))
+    cost = step.lower(keys, state, actions).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost["bytes accessed"]), sum(x.nbytes for x in jax.tree.leaves(state))
+
+
+def copy_rate_bytes_per_s(num_bytes: int = 256 * 2**20, repeats: int = 10) -> float:
+    """Bytes read plus written per second by a NumPy copy of ``num_bytes`` (best of repeats)."""
+    src = np.ones(num_bytes // 8)
+    dst = np.empty_like(src)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        np.copyto(dst, src)
+        best = min(best, time.perf_counter() - start)
+    return 2 * src.nbytes / best
+
+
+def make_rollout(env, params, num_envs: int, steps: int, reset: str | int = "per_env"):
+    """A jitted rollout of ``steps`` batch steps of ``batch_env(env, num_envs, reset)``."""
+    wrapped = batch_env(env, num_envs, reset)
 
     @jax.jit
     def rollout(key):
@@ -179,6 +216,7 @@ def main(argv: list[str] | None = None) -> None:
     _, state = env.reset(jax.random.PRNGKey(0), params)
     vehicles = int(state.traffic.valid.sum())
     peer, peer_vehicles = highway_env_steps_per_s(args.scenario, args.peer_steps)
+    copy_rate = copy_rate_bytes_per_s() if args.bandwidth else None
     rows, results = [], []
     for n in args.num_envs:
         variants = {"plain": "plain"} if args.plain else {}
@@ -200,9 +238,21 @@ def main(argv: list[str] | None = None) -> None:
             sps = n * args.steps / best[label]
             ratio = sps / peer if peer else None
             ratio_s = (f"{ratio:,.0f}x" if ratio >= 10 else f"{ratio:,.2f}x") if ratio else "n/a"
-            rows.append([n, label, mean_vehicles[label], f"{compile_s[label]:.1f}", sps, ratio_s])
+            row = [n, label, mean_vehicles[label], f"{compile_s[label]:.1f}", sps, ratio_s]
+            traffic = {}
+            if args.bandwidth:
+                accessed, state_size = step_bytes(env, params, n, reset)
+                rate = accessed * sps / n
+                row += [f"{accessed / 1e6:.1f}", f"{rate / 1e9:.1f}", f"{rate / copy_rate:.0%}"]
+                traffic = dict(
+                    bytes_accessed_per_batch_step=accessed,
+                    state_bytes=state_size,
+                    bytes_accessed_per_s=rate,
+                )
+            rows.append(row)
             results.append(
                 dict(
+                    **traffic,
                     num_envs=n,
                     reset=reset if isinstance(reset, str) else "pool",
                     reset_pool=None if isinstance(reset, str) else reset,
@@ -222,12 +272,16 @@ def main(argv: list[str] | None = None) -> None:
                 peer,
                 "1x",
             ]
+            + ["-"] * (3 if args.bandwidth else 0)
         )
     print_table(
         f"{args.scenario.capitalize()} simulation steps/s (10 Hz, random actions)",
-        ["num_envs", "reset", "vehicles/env", "compile s", "sim steps/s", "vs highway-env"],
+        ["num_envs", "reset", "vehicles/env", "compile s", "sim steps/s", "vs highway-env"]
+        + (["MB/step (XLA)", "GB/s", "of copy rate"] if args.bandwidth else []),
         rows,
     )
+    if args.bandwidth:
+        print(f"NumPy copy of 256 MiB: {copy_rate / 1e9:.1f} GB/s read + written")
     write_result(
         args.out_path,
         dict(
@@ -238,6 +292,7 @@ def main(argv: list[str] | None = None) -> None:
             vehicles_per_env=vehicles,
             steps=args.steps,
             plain=args.plain,
+            copy_bytes_per_s=copy_rate,
             reset_pool=list(args.reset_pool),
             repeats=args.repeats,
             highway_env_id=PEERS[args.scenario][0],
