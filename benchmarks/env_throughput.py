@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Literal
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import tyro
 
@@ -124,7 +125,7 @@ def step_bytes(env, params, num_envs: int, reset: str | int) -> tuple[float, int
         jax.random.split(jax.random.PRNGKey(0), num_envs), params
     )
     keys = jax.random.split(jax.random.PRNGKey(1), num_envs)
-    actions = jax.numpy.zeros((num_envs, 2), jax.numpy.float32)
+    actions = jnp.zeros((num_envs, 2), jnp.float32)
     step = jax.jit(lambda k, s, a: wrapped.step(k, s, a, params))
     cost = step.lower(keys, state, actions).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost

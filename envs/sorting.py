@@ -12,9 +12,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-# Counting beats the sort on a 2-core CPU up to about this many elements (measured under vmap:
-# 48 scenes of 65 elements 58 µs against 342 µs, of 257 elements 1.46 ms against 1.74 ms; 16
-# scenes of 513 elements 1.44 ms against 1.39 ms).
+# Counting beats the sort on a 2-core CPU up to about this many elements; at 257 the two are
+# even (`python -m benchmarks.sorting`, `benchmarks/results/sorting.json`).
 PAIRWISE_MAX_SIZE = 256
 
 
