@@ -378,9 +378,9 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
             # 40 chunks of about a second each: a checkpoint every 5 instead of every one cut
             # the stage's time outside its chunks and compile from 14.7 s to 5.8 s.
             critic_train=critic_train_like(cpu_train, checkpoint_every_chunks=5),
-            # 128-wide MLPs take half the update time of 256-wide ones at the same metrics
-            # within the seeds' spread (README: the pipeline's speed), and the SAC updates
-            # are most of the RL stage on a CPU.
+            # 128-wide MLPs take half the update time of 256-wide ones; success was the same
+            # and collisions within the seeds' spread (README: the pipeline's speed), and the
+            # SAC updates are most of the RL stage on a CPU.
             sac=SACConfig(hidden_sizes=(128, 128)),
             train=cpu_train,
             eval_max_decisions=150,
