@@ -210,7 +210,18 @@ def _placed_init(init_fn: Callable, placement: Placement, jit: Callable) -> Call
     call, when the state's structure is known): every process makes its own shards."""
     cache: dict[Any, Callable] = {}
 
+    mesh_devices = set(placement.mesh.devices.flat)
+
+    def onto_mesh(x):
+        # A state made by another stage may sit on other devices (e.g. critic pretraining's
+        # one seed on 2 of 3 devices): jit refuses committed inputs on another device set, so
+        # copy them over, replicated (``init_fn`` places them from there).
+        if isinstance(x, jax.Array) and x.is_fully_addressable and x.devices() != mesh_devices:
+            return jax.device_put(x, placement.replicated())
+        return x
+
     def init(keys, agent_state):
+        agent_state = jax.tree.map(onto_mesh, agent_state)
         shapes = jax.eval_shape(init_fn, keys, agent_state)
         signature = _signature(shapes)
         if signature not in cache:

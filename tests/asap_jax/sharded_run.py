@@ -116,6 +116,24 @@ def main() -> dict:
     return out
 
 
+def handover() -> dict:
+    """With three devices: a one-seed run on two of them hands its agent to a three-seed run
+    on all three (critic pretraining to the RL stage of a pipeline), as would a host copy."""
+    env = PointMass()
+    sac = make_sac(SACConfig(hidden_sizes=(16,)), (2,), jnp.float32, 2)
+    common = dict(progress=False, tensorboard=False, compiler_options=FAST_COMPILE)
+    first, _ = run(CONFIG, env, env.default_params, sac, key=jax.random.key(3), devices=2, **common)
+    kw = dict(seeds=[0, 1, 2], devices=3, **common)
+    a, ha = run(CONFIG, env, env.default_params, sac, init_state=first.agent, **kw)
+    b, hb = run(CONFIG, env, env.default_params, sac, init_state=jax.device_get(first.agent), **kw)
+    return {
+        "device_count": jax.device_count(),
+        "given_devices": len(jax.tree.leaves(first.agent)[0].sharding.device_set),
+        "records_close": records_close(ha.records, hb.records),
+        "state_max_diff": max_diff(leaves(a), leaves(b)),
+    }
+
+
 def _placement(devices, seeds, multi):
     from asap_jax.training.sharding import make_placement
 
@@ -123,4 +141,4 @@ def _placement(devices, seeds, multi):
 
 
 if __name__ == "__main__":
-    json.dump(main(), sys.stdout)
+    json.dump(handover() if sys.argv[1:] == ["handover"] else main(), sys.stdout)

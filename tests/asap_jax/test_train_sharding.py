@@ -1,6 +1,7 @@
 """Training on a device mesh: a run on two (forced host) devices gives the single-device
 results, its state is really sharded (seeds first, then environments), a checkpoint of it
-resumes on one device, and impossible device counts are refused with the counts that work."""
+resumes on one device, a state made on other devices starts a run, and impossible device counts
+are refused with the counts that work."""
 
 from __future__ import annotations
 
@@ -48,6 +49,22 @@ def test_one_seed_splits_its_environments_and_replicates_the_rest(two_devices):
 def test_a_sharded_checkpoint_resumes_on_one_device(two_devices):
     resumed = two_devices["resume_across_device_counts"]
     assert resumed["records_close"] and resumed["state_max_diff"] < 1e-5
+
+
+def test_a_state_on_other_devices_starts_a_run_on_this_mesh():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=3")
+    env.pop("JAX_PLATFORMS", None)
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), "handover"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    given = json.loads(done.stdout.strip().splitlines()[-1])
+    assert given["device_count"] == 3 and given["given_devices"] == 2
+    assert given["records_close"] and given["state_max_diff"] < 1e-5
 
 
 def test_mesh_shapes_put_seeds_first_and_refuse_what_cannot_split():
