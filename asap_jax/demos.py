@@ -312,6 +312,132 @@ def collect_skill_agent(
     return _finish(states, controls, active, success, scenes, horizon, meta)
 
 
+def make_relabeller(
+    skill_env: Any,
+    params: Any,
+    act: Callable[[Any, jax.Array, jax.Array], jax.Array],
+    *,
+    num_episodes: int,
+    max_decisions: int,
+    expert: ExpertConfig | None = None,
+) -> Callable[[Any, jax.Array], Demonstrations]:
+    """DAgger's data: the states a skill-space policy visits, each labelled by the rule expert.
+
+    The policy drives (``skill_env``, vmapped episodes, one jitted scan that stops working once
+    every episode has ended). At every decision the scenario's rule expert (``rule_driver``,
+    fresh memory) drives a copy of the scene for one skill, ``horizon`` simulation steps with
+    the traffic; the states it reaches are the label of the scene where it started. The
+    policy's own skill then moves the episode on. The result holds one single-segment episode
+    per decision taken before the episode ended, so ``segments`` and the recovery treat it like
+    any demonstration set; a label whose copy ended inside the skill (the expert crashed or
+    arrived) is shorter than one segment and so yields none.
+
+    Args:
+        skill_env: ``asap_jax.skill_env.SkillEnv`` over a scene environment.
+        params: environment parameters.
+        act: ``act(policy_params, obs (B, ...), key) -> actions (B, k)``.
+        num_episodes: parallel episodes.
+        max_decisions: skill budget per episode.
+        expert: the labelling expert's settings (its ``noise_std`` perturbs the labels; DAgger
+            wants 0); the scenario's defaults if None.
+
+    Returns:
+        ``relabel(policy_params, key) -> Demonstrations``, compiled once (the parameters are
+        traced): episodes of ``horizon + 1`` states (the visited one, then the expert's), the
+        expert's controls, ``success`` true where the label's copy neither crashed nor left
+        the road, and in ``metadata`` the policy's own ``policy_success`` and
+        ``policy_collision`` rates over its episodes.
+
+    Raises:
+        ValueError: a count below 1, or the other scenario family's expert settings.
+    """
+    validation.check_int("make_relabeller", "num_episodes", num_episodes, lo=1)
+    validation.check_int("make_relabeller", "max_decisions", max_decisions, lo=1)
+    driver = rule_driver(skill_env, expert)
+    horizon = skill_env.horizon
+    cfg = skill_env.config
+
+    def label(state, k):
+        """The expert's ``horizon`` steps from ``state``: (T, 5) rows, (T, 2) controls, (T,)
+        active, and whether the copy ended without a crash or leaving the road."""
+
+        def sim(carry, sk):
+            st, memory = carry
+            act_key, step_key = jax.random.split(sk)
+            action, memory = driver.act(st, memory, act_key)
+            was_done = st.done
+            st, *_ = skill_env.transition(
+                step_key, st, lambda e: bicycle_step(cfg, e, action), params
+            )
+            return (st, memory), (_ego_row(st), action, ~was_done)
+
+        (end, _), out = jax.lax.scan(sim, (state, driver.memory0), jax.random.split(k, horizon))
+        return (*out, ~end.crashed & ~end.out_of_road)
+
+    def run(policy_params, k):
+        reset_key, run_key = jax.random.split(k)
+        states0 = jax.vmap(skill_env.reset_state, in_axes=(0, None))(
+            jax.random.split(reset_key, num_episodes), params
+        )
+        obs0 = jax.vmap(skill_env.observe, in_axes=(0, None))(states0, params)
+
+        def work(carry, dk):
+            state, obs = carry
+            label_key, act_key, step_key = jax.random.split(dk, 3)
+            rows, controls, active, clean = jax.vmap(label)(
+                state, jax.random.split(label_key, num_episodes)
+            )
+            visited = ~state.done
+            actions = act(policy_params, obs, act_key)
+            obs, nxt, *_ = jax.vmap(skill_env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(step_key, num_episodes), state, actions, params
+            )
+            start = jax.vmap(_ego_row)(state)
+            rows = jnp.concatenate([start[:, None], rows], axis=1)
+            active = active & visited[:, None]
+            return (nxt, obs), (state, rows, controls, active, clean, visited)
+
+        def body(carry, dk):
+            # Once every episode has ended, the decisions left cost nothing (the branch is
+            # skipped) and label nothing (``visited`` is false).
+            shapes = jax.eval_shape(work, carry, dk)[1]
+            idle = lambda carry, dk: (
+                carry,
+                jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes),
+            )
+            return jax.lax.cond(jnp.all(carry[0].done), idle, work, carry, dk)
+
+        (final, _), out = jax.lax.scan(
+            body, (states0, obs0), jax.random.split(run_key, max_decisions)
+        )
+        outcome = {
+            "policy_success": jnp.mean(final.arrived & ~final.crashed & ~final.out_of_road),
+            "policy_collision": jnp.mean(final.crashed | final.out_of_road),
+        }
+        # (D, E, ...) -> (D * E, ...): decisions of all episodes, one label each.
+        return jax.tree_util.tree_map(lambda x: x.reshape(-1, *x.shape[2:]), out), outcome
+
+    compiled = jax.jit(run)
+    meta = {
+        "expert": "rule_relabelled",
+        "expert_config": dataclasses.asdict(driver.config),
+        "episodes": int(num_episodes),
+        "max_decisions": int(max_decisions),
+    }
+
+    def relabel(policy_params: Any, key: jax.Array) -> Demonstrations:
+        out, outcome = jax.device_get(compiled(policy_params, key))
+        scenes, rows, controls, active, clean, visited = out
+        pick = lambda x: np.asarray(x)[visited]
+        scenes = jax.tree_util.tree_map(lambda x: pick(x)[:, None], scenes)
+        active = pick(active)
+        controls = np.where(active[..., None], pick(controls), np.nan)
+        metadata = dict(meta, **{k: float(v) for k, v in outcome.items()})
+        return _finish(pick(rows), controls, active, pick(clean), scenes, horizon, metadata)
+
+    return relabel
+
+
 # ------------------------------------------------------------------------------------- files
 
 

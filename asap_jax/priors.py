@@ -77,6 +77,38 @@ class ActorPretrainConfig:
         num("reference_kl_weight", self.reference_kl_weight, lo=0.0)
 
 
+@dataclasses.dataclass(frozen=True)
+class DaggerConfig:
+    """Refinement of the pretrained actor by DAgger (Ross et al., 2011) with the rule expert.
+
+    Behaviour cloning learns from the states the expert visits; in closed loop the actor soon
+    drifts into states the expert never showed it (driving too fast into a slower leader, at
+    the wrong speed into a junction) and crashes. Each round rolls out the current actor,
+    labels every state it visits with the skill the rule expert drives from there
+    (``asap_jax.demos.make_relabeller``, recovered like the demonstrations), adds them to the
+    data and fits the actor again on all of it.
+
+    Attributes:
+        rounds: DAgger rounds after the first fit (0: behaviour cloning only, the paper's).
+        episodes: actor episodes rolled out per round (vmapped).
+        max_decisions: skill budget per episode; None: the pipeline's evaluation budget.
+        label_noise_std: perturbation of the labelling expert's actions (0: its own skill).
+    """
+
+    rounds: int = 0
+    episodes: int = 256
+    max_decisions: int | None = None
+    label_noise_std: float = 0.0
+
+    def __post_init__(self):
+        owner = "DaggerConfig"
+        validation.check_int(owner, "rounds", self.rounds, lo=0)
+        validation.check_int(owner, "episodes", self.episodes, lo=1)
+        if self.max_decisions is not None:
+            validation.check_int(owner, "max_decisions", self.max_decisions, lo=1)
+        validation.check_number(owner, "label_noise_std", self.label_noise_std, lo=0.0)
+
+
 def pretrain_loss(
     config: ActorPretrainConfig, mu: jax.Array, log_std: jax.Array, action: jax.Array
 ) -> tuple[jax.Array, dict[str, jax.Array]]:

@@ -88,6 +88,14 @@ def stage_needs(
     # states (5 floats) and controls (2 floats) per step, a scene per skill boundary
     demo_bytes = e * (steps * 7 * 4 + decisions * scene_bytes)
     segments = e * decisions  # an upper bound: episodes that end early have fewer
+    # DAgger: every round labels up to episodes x decisions states (one scene and one
+    # skill's states and controls each), all of them held at once while a round rolls out.
+    dagger = config.dagger
+    dagger_decisions = dagger.max_decisions or config.eval_max_decisions
+    labels = dagger.rounds * dagger.episodes * dagger_decisions
+    rollout_bytes = 0
+    if dagger.rounds:
+        rollout_bytes = 2 * dagger.episodes * dagger_decisions * (scene_bytes + (h + 1) * 7 * 4)
     needs = []
     if config.expert == "rl":
         train = config.expert_train or config.train
@@ -118,9 +126,11 @@ def stage_needs(
         StageNeed(
             "actor",
             "actor pretraining",
-            segments * (obs_bytes + scene_bytes + action_size * 4),
-            f"observations of up to {segments:,} segments x {obs_bytes:,} B",
-            "demo_episodes or the observation size",
+            (segments + labels) * (obs_bytes + scene_bytes + action_size * 4) + rollout_bytes,
+            f"observations of up to {segments:,} segments"
+            + (f" and {labels:,} DAgger labels" if labels else "")
+            + f" x {obs_bytes:,} B",
+            "demo_episodes, dagger.episodes or the observation size",
         ),
         StageNeed(
             "critic",

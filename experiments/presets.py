@@ -21,7 +21,7 @@ import envs
 from asap_jax.agents.sac import SACConfig
 from asap_jax.experts import RuleExpertConfig
 from asap_jax.files import register_added_setting
-from asap_jax.priors import ActorPretrainConfig
+from asap_jax.priors import ActorPretrainConfig, DaggerConfig
 from asap_jax.skill_env import REFERENCE_MAX_HORIZON
 from asap_jax.skills import RecoveryConfig
 from asap_jax.training import TrainConfig
@@ -34,6 +34,13 @@ from envs.junction.expert import JunctionExpertConfig
 # runs rebuild their agents).
 register_added_setting(
     "num_conflicts", 0, lambda config: config.get("scenario") in ("roundabout", "intersection")
+)
+# DAgger joined the pipeline after runs were made: a saved pipeline configuration without
+# ``dagger`` pretrained its actor by behaviour cloning alone.
+register_added_setting(
+    "dagger",
+    {"episodes": 256, "label_noise_std": 0.0, "max_decisions": None, "rounds": 0},
+    lambda config: "actor_pretrain" in config,
 )
 
 PresetName = Literal["smoke", "cpu", "cpu-bev", "paper"]
@@ -144,6 +151,8 @@ class PipelineConfig:
         recovery: skill recovery settings.
         recovery_batch: segments per recovery call.
         actor_pretrain: actor pretraining settings.
+        dagger: DAgger rounds that refine the pretrained actor with rule-expert labels of the
+            states it visits (0 rounds: behaviour cloning only, the paper's).
         critic_pretrain_updates: critic pretraining updates with the actor frozen (the
             original: 4000).
         critic_train: collection settings of critic pretraining (its ``num_chunks`` ×
@@ -174,6 +183,7 @@ class PipelineConfig:
     recovery: RecoveryConfig = RecoveryConfig()
     recovery_batch: int = 4096
     actor_pretrain: ActorPretrainConfig = ActorPretrainConfig()
+    dagger: DaggerConfig = DaggerConfig()
     critic_pretrain_updates: int = 4000
     critic_train: TrainConfig = TrainConfig()
     sac: SACConfig = SACConfig()
@@ -215,6 +225,7 @@ class PipelineConfig:
             ("rule_expert", expert_type),
             ("recovery", RecoveryConfig),
             ("actor_pretrain", ActorPretrainConfig),
+            ("dagger", DaggerConfig),
             ("critic_train", TrainConfig),
             ("sac", SACConfig),
             ("train", TrainConfig),
@@ -231,6 +242,11 @@ class PipelineConfig:
             raise ValueError(
                 f"{owner}.demo_max_steps ({self.demo_max_steps}) must cover at least one skill "
                 f"(horizon = {self.horizon} steps)."
+            )
+        if self.dagger.rounds and self.expert != "rule":
+            raise ValueError(
+                f"{owner}.dagger.rounds={self.dagger.rounds} needs expert='rule' (the rule expert "
+                f"labels the states the actor visits); got expert={self.expert!r}."
             )
 
     def replace(self, **changes: Any) -> PipelineConfig:

@@ -29,7 +29,7 @@ import envs
 from asap_jax import demos as demos_lib
 from asap_jax import skills
 from asap_jax.agents.sac import SAC, make_sac
-from asap_jax.files import FileValidationError, read_json
+from asap_jax.files import FileValidationError, canonical, read_json
 from asap_jax.io import to_jsonable, write_json_atomic
 from asap_jax.priors import pretrain_actor
 from asap_jax.skill_env import SkillEnv
@@ -107,6 +107,8 @@ class Context:
     # Devices the training stages spread their state over (None: as many as split evenly);
     # not part of the run's configuration, so a run resumes on any device count.
     devices: int | None = None
+    # Compiled programs a stage builds once and calls again (e.g. every DAgger round's).
+    cache: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     @functools.cached_property
     def train_env(self) -> Any:
@@ -254,51 +256,7 @@ def stage_recovery(ctx: Context, demos: demos_lib.Demonstrations) -> dict[str, n
         return data
 
     def recover_all():
-        seg = demos_lib.segments(demos)
-        if len(seg["episode"]) == 0:
-            raise RuntimeError("the demonstrations hold no complete skill segment.")
-        world = seg["world"]
-        origin = world[:, 0]
-        local = jax.vmap(skills.to_ego)(world[:, 1:, :4], origin[:, :2], origin[:, 2])
-        v0, a0 = origin[:, 3], origin[:, 4]
-        actions, errors = [], []
-        key = jax.random.PRNGKey(cfg.seed + 2)
-        for start in range(0, len(v0), cfg.recovery_batch):
-            sl = slice(start, start + cfg.recovery_batch)
-            n = len(v0[sl])
-            pad = cfg.recovery_batch - n  # one compiled shape for every batch
-            padf = lambda x, pad=pad: np.concatenate([x, np.repeat(x[-1:], pad, 0)])
-            key, k = jax.random.split(key)
-            if cfg.skill == "paper":
-                space = ctx.skill_env.space
-                res = skills.recover(
-                    space,
-                    padf(np.asarray(local[sl])),
-                    padf(v0[sl]),
-                    padf(a0[sl]),
-                    key=k,
-                    config=cfg.recovery,
-                )
-                actions.append(np.asarray(res.action)[:n])
-                errors.append(np.asarray(res.error)[:n])
-            else:
-                windows = reference_windows(np.asarray(local[sl]))
-                params, _ = skills.reference.recover(
-                    padf(windows), padf(v0[sl]), key=k, config=cfg.recovery
-                )
-                params = np.asarray(params)[:n]
-                actions.append(np.asarray(jax.vmap(skills.reference.params_to_action)(params)))
-                gen = jax.vmap(
-                    lambda p, v: skills.reference.generate(p[0], p[1], v, p[2], cfg.horizon)
-                )(params, v0[sl])
-                err = np.linalg.norm(np.asarray(gen)[:, 1:, :2] - windows[:, 1:, :2], axis=-1)
-                errors.append(err.mean(-1))
-        return {
-            "episode": seg["episode"],
-            "index": seg["index"],
-            "action": np.concatenate(actions).astype(np.float32),
-            "error": np.concatenate(errors).astype(np.float32),
-        }
+        return recover_segments(cfg, ctx.skill_env, demos, jax.random.PRNGKey(cfg.seed + 2))
 
     data = timed(ctx, "recovery", recover_all)
     err = data["error"]
@@ -317,6 +275,63 @@ def stage_recovery(ctx: Context, demos: demos_lib.Demonstrations) -> dict[str, n
     )
     write_recovered(path, data, sections)
     return data
+
+
+def recover_segments(
+    cfg: PipelineConfig, skill_env: SkillEnv, demos: demos_lib.Demonstrations, key: jax.Array
+) -> dict[str, np.ndarray]:
+    """θ of every ``horizon``-step segment of ``demos`` (batched, jitted; one compiled shape).
+
+    Returns:
+        Host arrays over the M segments: ``episode`` and ``index`` (which scene each starts
+        from), ``action`` (M, k) in [-1, 1] and ``error`` (M,) mean position error, m.
+
+    Raises:
+        RuntimeError: ``demos`` holds no complete segment.
+    """
+    seg = demos_lib.segments(demos)
+    if len(seg["episode"]) == 0:
+        raise RuntimeError("the demonstrations hold no complete skill segment.")
+    world = seg["world"]
+    origin = world[:, 0]
+    local = jax.vmap(skills.to_ego)(world[:, 1:, :4], origin[:, :2], origin[:, 2])
+    v0, a0 = origin[:, 3], origin[:, 4]
+    actions, errors = [], []
+    for start in range(0, len(v0), cfg.recovery_batch):
+        sl = slice(start, start + cfg.recovery_batch)
+        n = len(v0[sl])
+        pad = cfg.recovery_batch - n  # one compiled shape for every batch
+        padf = lambda x, pad=pad: np.concatenate([x, np.repeat(x[-1:], pad, 0)])
+        key, k = jax.random.split(key)
+        if cfg.skill == "paper":
+            res = skills.recover(
+                skill_env.space,
+                padf(np.asarray(local[sl])),
+                padf(v0[sl]),
+                padf(a0[sl]),
+                key=k,
+                config=cfg.recovery,
+            )
+            actions.append(np.asarray(res.action)[:n])
+            errors.append(np.asarray(res.error)[:n])
+        else:
+            windows = reference_windows(np.asarray(local[sl]))
+            params, _ = skills.reference.recover(
+                padf(windows), padf(v0[sl]), key=k, config=cfg.recovery
+            )
+            params = np.asarray(params)[:n]
+            actions.append(np.asarray(jax.vmap(skills.reference.params_to_action)(params)))
+            gen = jax.vmap(
+                lambda p, v: skills.reference.generate(p[0], p[1], v, p[2], cfg.horizon)
+            )(params, v0[sl])
+            err = np.linalg.norm(np.asarray(gen)[:, 1:, :2] - windows[:, 1:, :2], axis=-1)
+            errors.append(err.mean(-1))
+    return {
+        "episode": seg["episode"],
+        "index": seg["index"],
+        "action": np.concatenate(actions).astype(np.float32),
+        "error": np.concatenate(errors).astype(np.float32),
+    }
 
 
 def reference_windows(local: np.ndarray) -> np.ndarray:
@@ -339,34 +354,130 @@ def demo_observations(ctx: Context, demos: demos_lib.Demonstrations, data: dict)
 
 
 def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> Any:
-    """Stage 3: pretrain the actor on D_θ (paper Eq. 2)."""
+    """Stage 3: pretrain the actor on D_θ (paper Eq. 2), then refine it by ``config.dagger``.
+
+    Each DAgger round's labelled states and their recovered skills are kept in ``dagger/``
+    (``round_<r>.npz``, ``round_<r>_recovered.npz``), so a stopped stage resumes without
+    rolling them out again; ``dagger.json`` records every round.
+    """
     path = ctx.run_dir / "actor_params"
+    cfg = ctx.config
     ctx.stage, ctx.stage_dir = "actor pretraining", None
     template = fresh_actor(ctx, 3)
     if path.exists():
         params = read_params(path, template, "actor network")
         ctx.log(f"[3/6] actor pretraining: cached {path.name}")
         return params
+    inputs = [demo_observations(ctx, demos, data)]
+    actions = [data["action"]]
 
-    def train():
-        obs = demo_observations(ctx, demos, data)
+    def fit():
         return pretrain_actor(
             ctx.sac,
             template,
-            obs,
-            data["action"],
-            jax.random.PRNGKey(ctx.config.seed + 3),
-            ctx.config.actor_pretrain,
+            jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *inputs),
+            np.concatenate(actions),
+            jax.random.PRNGKey(cfg.seed + 3),
+            cfg.actor_pretrain,
         )
 
-    params, history = timed(ctx, "actor_pretrain", train)
-    write_json_atomic(ctx.run_dir / "actor_history.json", history)
+    params, history = timed(ctx, "actor_pretrain", fit)
     ctx.log(
         f"[3/6] actor pretraining: held-out NLL {history[0]['val_nll']:.3f} -> "
         f"{min(h['val_nll'] for h in history):.3f} over {len(history) - 1} epochs"
     )
+    rounds = []
+    for r in range(1, cfg.dagger.rounds + 1):
+        ctx.stage = f"actor pretraining (DAgger round {r} of {cfg.dagger.rounds})"
+        labels, recovered = timed(ctx, "dagger", functools.partial(dagger_round, ctx, params, r))
+        inputs.append(demo_observations(ctx, labels, recovered))
+        actions.append(recovered["action"])
+        params, history = timed(ctx, "dagger", fit)
+        rounds.append(
+            {
+                "round": r,
+                "policy_success": labels.metadata["policy_success"],
+                "policy_collision": labels.metadata["policy_collision"],
+                "labels": len(recovered["action"]),
+                "label_error_mean_m": float(recovered["error"].mean()),
+                "examples": int(sum(len(a) for a in actions)),
+                "val_nll": min(h["val_nll"] for h in history),
+            }
+        )
+        ctx.log(
+            f"[3/6] DAgger round {r}/{cfg.dagger.rounds}: the actor succeeded in "
+            f"{rounds[-1]['policy_success']:.2f} and collided in "
+            f"{rounds[-1]['policy_collision']:.2f} of {cfg.dagger.episodes} episodes; "
+            f"{rounds[-1]['labels']} expert labels (recovery error "
+            f"{rounds[-1]['label_error_mean_m']:.3f} m), refit on {rounds[-1]['examples']}: "
+            f"held-out NLL {rounds[-1]['val_nll']:.3f}"
+        )
+    if rounds:
+        write_json_atomic(ctx.run_dir / "dagger.json", rounds)
+    write_json_atomic(ctx.run_dir / "actor_history.json", history)
     write_params(path, params, "actor network")
     return params
+
+
+def dagger_sections(cfg: PipelineConfig, action_size: int, round_index: int) -> dict[str, Any]:
+    """The settings DAgger round ``round_index``'s files depend on (their fingerprint)."""
+    return canonical(
+        to_jsonable(
+            {
+                "recovery": recovery_sections(cfg, action_size),
+                "actor_pretrain": cfg.actor_pretrain,
+                "sac": cfg.sac,
+                "dagger": cfg.dagger,
+                "eval_max_decisions": cfg.eval_max_decisions,
+                "round": round_index,
+            }
+        )
+    )
+
+
+def dagger_round(
+    ctx: Context, actor_params: Any, round_index: int
+) -> tuple[demos_lib.Demonstrations, dict[str, np.ndarray]]:
+    """DAgger round ``round_index``: the states ``actor_params`` (sampling) visits, labelled by
+    the rule expert, and the skills recovered from the labels; read from ``dagger/`` when a
+    stopped stage already made them."""
+    cfg = ctx.config
+    folder = ctx.run_dir / "dagger"
+    demo_path = folder / f"round_{round_index}.npz"
+    rec_path = folder / f"round_{round_index}_recovered.npz"
+    action_size = ctx.skill_env.action_size
+    sections = dagger_sections(cfg, action_size, round_index)
+    if demo_path.exists() and rec_path.exists():
+        template = ctx.env.reset_state(jax.random.PRNGKey(0), ctx.env_params)
+        labels = demos_lib.load(demo_path, template, config=sections)
+        recovered = read_recovered(
+            rec_path, sections, action_size=action_size, skill=cfg.skill, demos=labels
+        )
+        ctx.log(f"[3/6] DAgger round {round_index}: cached {demo_path.name}")
+        return labels, recovered
+    relabel = _relabeller(ctx)
+    labels = relabel(actor_params, jax.random.PRNGKey(cfg.seed + 1000 + round_index))
+    recovered = recover_segments(
+        cfg, ctx.skill_env, labels, jax.random.PRNGKey(cfg.seed + 2000 + round_index)
+    )
+    demos_lib.save(labels, demo_path, config=sections)
+    write_recovered(rec_path, recovered, sections)
+    return labels, recovered
+
+
+def _relabeller(ctx: Context) -> Callable[[Any, jax.Array], demos_lib.Demonstrations]:
+    """The run's DAgger roll-out, compiled once for all its rounds."""
+    if "relabeller" not in ctx.cache:
+        cfg = ctx.config
+        ctx.cache["relabeller"] = demos_lib.make_relabeller(
+            ctx.skill_env,
+            ctx.env_params,
+            lambda params, obs, key: ctx.sac.act(params, obs, key, False),
+            num_episodes=cfg.dagger.episodes,
+            max_decisions=cfg.dagger.max_decisions or cfg.eval_max_decisions,
+            expert=dataclasses.replace(cfg.rule_expert, noise_std=cfg.dagger.label_noise_std),
+        )
+    return ctx.cache["relabeller"]
 
 
 def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:

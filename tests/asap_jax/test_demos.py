@@ -176,3 +176,88 @@ def test_each_scenario_family_takes_its_own_expert_settings(tiny):
             max_steps=10,
             expert=JunctionExpertConfig(),
         )
+
+
+@pytest.fixture(scope="module")
+def relabelled():
+    """DAgger labels of a slow, straight skill policy on the tiny road (3 episodes)."""
+    from asap_jax.skill_env import SkillEnv
+
+    env, params = envs.make("highway", **TINY)
+    senv = SkillEnv(env, skill="paper", horizon=5)
+    slow = np.array([0.0, 0.0, -0.3, 0.0], np.float32)
+
+    def act(policy_params, obs, key):
+        del key
+        return jax.numpy.tile(policy_params, (obs.shape[0], 1))
+
+    expert = RuleExpertConfig(noise_std=0.0)
+    make = lambda decisions: demos_lib.make_relabeller(
+        senv, params, act, num_episodes=3, max_decisions=decisions, expert=expert
+    )
+    relabel = make(60)
+    labels = relabel(slow, jax.random.PRNGKey(3))
+    return senv, params, slow, expert, labels, make, relabel
+
+
+def test_relabelled_states_are_the_policys_and_the_labels_the_experts(relabelled):
+    senv, params, slow, expert, labels, *_ = relabelled
+    e = 3
+    assert labels.horizon == 5 and labels.states.shape[1:] == (6, 5)
+    assert labels.scenes.ego.x.shape == (labels.num_episodes, 1)
+    first = jax.tree_util.tree_map(lambda x: jax.numpy.asarray(x[:, 0]), labels.scenes)
+    assert not np.any(first.done)  # only decisions taken before the episode ended
+    # Each label starts at its scene's ego state ...
+    np.testing.assert_allclose(labels.states[:, 0, 0], first.ego.x, atol=1e-6)
+    np.testing.assert_allclose(labels.states[:, 0, 3], first.ego.speed, atol=1e-6)
+    # ... and is what the noise-free expert drives from that scene (the traffic is
+    # deterministic), not what the policy drove.
+    driver = demos_lib.rule_driver(senv, expert)
+    for i in (0, e + 1, labels.num_episodes - 1):
+        state = jax.tree_util.tree_map(lambda x, i=i: x[i], first)
+        memory, rows = driver.memory0, []
+        for _ in range(5):
+            action, memory = driver.act(state, memory, jax.random.PRNGKey(0))
+            state, *_ = senv.transition(
+                jax.random.PRNGKey(0),
+                state,
+                lambda ego, action=action: envs.ego.bicycle_step(senv.config, ego, action),
+                params,
+            )
+            rows.append([state.ego.x, state.ego.y, state.ego.heading, state.ego.speed])
+        n = labels.lengths[i] - 1
+        np.testing.assert_allclose(labels.states[i, 1 : 1 + n, :4], np.asarray(rows)[:n], atol=1e-4)
+    # The policy moved the episodes on: decision 1's scene is decision 0's after the policy's
+    # skill, not after the expert's label.
+    second = jax.tree_util.tree_map(lambda x: x[e : 2 * e], first)
+    for j in range(e):
+        scene0 = jax.tree_util.tree_map(lambda x, j=j: x[j], first)
+        _, moved, *_ = senv.step(jax.random.PRNGKey(0), scene0, slow, params)
+        np.testing.assert_allclose(second.ego.x[j], moved.ego.x, atol=1e-4)
+        assert abs(labels.states[j, -1, 3] - moved.ego.speed) > 0.5
+    assert 0.0 <= labels.metadata["policy_success"] <= 1.0
+    assert 0.0 <= labels.metadata["policy_collision"] <= 1.0
+    assert labels.metadata["expert"] == "rule_relabelled"
+    inside = np.arange(5)[None, :] < (labels.lengths - 1)[:, None]
+    assert np.all(np.abs(labels.controls[inside]) <= 1.0)
+    assert np.all(np.isnan(labels.controls[~inside]))
+
+
+def test_decisions_after_every_episode_ended_label_nothing(relabelled):
+    *_, labels, make, relabel = relabelled
+    longer = make(120)(relabelled[2], jax.random.PRNGKey(3))
+    assert labels.num_episodes < 3 * 60  # every episode ended inside the first budget
+    assert longer.num_episodes == labels.num_episodes
+    np.testing.assert_array_equal(longer.states, labels.states)
+    # One compiled program serves any parameters (here: a faster policy).
+    faster = relabel(np.array([0.0, 0.0, 0.6, 0.0], np.float32), jax.random.PRNGKey(3))
+    assert faster.num_episodes < labels.num_episodes
+    with pytest.raises(ValueError, match="max_decisions"):
+        make(0)
+
+
+def test_relabelled_labels_recover_like_demonstrations(relabelled):
+    *_, labels, _, _ = relabelled
+    seg = demos_lib.segments(labels)
+    assert len(seg["episode"]) == int(np.sum(labels.lengths == 6))
+    assert np.all(seg["index"] == 0)

@@ -330,3 +330,47 @@ def test_cached_demos_and_json_of_another_configuration_are_refused(smoke_ctx, t
     (tmp_path / "asap_rl" / "history.json").write_bytes(b"\x00\xff")
     with pytest.raises(FileValidationError, match=r"history\.json is not readable JSON"):
         stage_rl(ctx, None)
+
+
+def test_dagger_rounds_refine_the_actor_and_a_stopped_stage_reuses_its_rounds(smoke_run, tmp_path):
+    from asap_jax.demos import DemoFileError
+    from asap_jax.priors import DaggerConfig
+
+    cfg = preset("smoke").replace(dagger=DaggerConfig(rounds=2, episodes=4, max_decisions=20))
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    for name in ("demos.npz", "recovered.npz"):  # they do not depend on the DAgger settings
+        shutil.copy(smoke_run / name, run_dir / name)
+    lines = []
+    ctx = build_context(cfg, run_dir, resume=True, progress=False, log=lines.append)
+    demos = stage_demos(ctx)
+    data = stage_recovery(ctx, demos)
+    actor = stages.stage_actor(ctx, demos, data)
+    rounds = json.loads((run_dir / "dagger.json").read_text())
+    assert [r["round"] for r in rounds] == [1, 2]
+    assert all(r["labels"] > 0 for r in rounds)
+    assert rounds[0]["examples"] == len(data["action"]) + rounds[0]["labels"]
+    assert rounds[1]["examples"] == rounds[0]["examples"] + rounds[1]["labels"]
+    assert any("DAgger round 2/2: the actor succeeded in" in line for line in lines)
+    assert ctx.timings["dagger"] > 0.0
+    # Stopped after round 1: the round's labels are read back, not rolled out again, and the
+    # refit gives the same actor (same data, same keys).
+    shutil.rmtree(run_dir / "actor_params")
+    for name in ("dagger.json", "dagger/round_2.npz", "dagger/round_2_recovered.npz"):
+        (run_dir / name).unlink()
+    lines.clear()
+    ctx = build_context(cfg, run_dir, resume=True, progress=False, log=lines.append)
+    again = stages.stage_actor(ctx, demos, data)
+    assert "[3/6] DAgger round 1: cached round_1.npz" in lines
+    assert not any("DAgger round 2: cached" in line for line in lines)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(actor), jax.tree_util.tree_leaves(again), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    # A round file made under other settings, or a broken one, is refused with its path.
+    other = ctx.config.replace(dagger=DaggerConfig(rounds=2, episodes=4, label_noise_std=0.1))
+    with pytest.raises(DemoFileError, match=r"round_1\.npz was made with another"):
+        stages.dagger_round(dataclasses.replace(ctx, config=other), actor, 1)
+    (run_dir / "dagger" / "round_1.npz").write_bytes(b"broken")
+    with pytest.raises(DemoFileError, match=r"round_1\.npz is not a readable"):
+        stages.dagger_round(ctx, actor, 1)

@@ -215,3 +215,35 @@ def test_a_run_dir_without_work_is_taken_over(tmp_path):
     opened.commit(lines.append)
     assert "replaced" in lines[0]
     assert json.loads((tmp_path / "config.json").read_text())["horizon"] == 10
+
+
+def test_dagger_settings_are_checked_and_need_the_rule_expert():
+    from asap_jax.priors import DaggerConfig
+
+    for bad, match in (
+        (dict(rounds=-1), r"DaggerConfig\.rounds must be an integer >= 0"),
+        (dict(episodes=0), r"DaggerConfig\.episodes must be an integer >= 1"),
+        (dict(max_decisions=0), r"DaggerConfig\.max_decisions must be an integer >= 1"),
+        (dict(label_noise_std=float("nan")), r"DaggerConfig\.label_noise_std"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            DaggerConfig(**bad)
+    with pytest.raises(ValueError, match=r"dagger\.rounds=2 needs expert='rule'.*got expert='rl'"):
+        preset("smoke").replace(expert="rl", dagger=DaggerConfig(rounds=2))
+    with pytest.raises(ValueError, match=r"PipelineConfig\.dagger"):
+        preset("smoke").replace(dagger={"rounds": 1})
+
+
+def test_a_run_saved_before_dagger_resumes_as_behaviour_cloning(tmp_path):
+    from asap_jax.files import canonical, config_diff
+    from asap_jax.io import to_jsonable
+    from asap_jax.priors import DaggerConfig
+
+    cfg = preset("smoke")
+    saved = canonical(to_jsonable(cfg))
+    del saved["dagger"]
+    cloning = canonical(to_jsonable(cfg.replace(dagger=DaggerConfig(rounds=0))))
+    assert config_diff(saved, cloning, new_unset_ok=True) == []
+    refining = canonical(to_jsonable(cfg.replace(dagger=DaggerConfig(rounds=3))))
+    (diff,) = config_diff(saved, refining, new_unset_ok=True)
+    assert diff.startswith("dagger: missing in file, now {") and "'rounds': 3" in diff
