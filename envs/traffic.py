@@ -31,7 +31,7 @@ from envs.road import Road
 
 def idm_acceleration(
     speed: jax.Array,
-    desired_speed: jax.Array,
+    desired_speed: jax.Array | None,
     gap: jax.Array,
     approach_rate: jax.Array,
     *,
@@ -40,6 +40,7 @@ def idm_acceleration(
     min_gap: jax.Array,
     time_headway: jax.Array,
     delta: jax.Array,
+    free: jax.Array | None = None,
 ) -> jax.Array:
     """Intelligent Driver Model acceleration (Treiber, Hennecke and Helbing, 2000).
 
@@ -63,12 +64,15 @@ def idm_acceleration(
         min_gap: s0, jam distance, m.
         time_headway: T, s.
         delta: δ, acceleration exponent.
+        free: ``idm_free_term(speed, desired_speed, delta)`` when the caller already has it
+            (it is the model's only power; a vehicle's is the same for every leader); then
+            ``desired_speed`` and ``delta`` are not read.
 
     Returns:
         Acceleration in m/s² (not clipped; strongly negative when the gap is tiny).
     """
-    v0 = jnp.maximum(desired_speed, 0.1)
-    free = 1.0 - (jnp.maximum(speed, 0.0) / v0) ** delta
+    if free is None:
+        free = idm_free_term(speed, desired_speed, delta)
     s_star = min_gap + jnp.maximum(
         0.0,
         speed * time_headway + speed * approach_rate / (2.0 * jnp.sqrt(accel_max * decel_comfort)),
@@ -77,6 +81,12 @@ def idm_acceleration(
     safe_gap = jnp.maximum(jnp.where(has_leader, gap, 1.0), 0.01)
     interaction = jnp.where(has_leader, (s_star / safe_gap) ** 2, 0.0)
     return accel_max * (free - interaction)
+
+
+def idm_free_term(speed: jax.Array, desired_speed: jax.Array, delta: jax.Array) -> jax.Array:
+    """The free-road part ``1 - (v / v0)^δ`` of the IDM (dimensionless; speeds in m/s, v0
+    below 0.1 m/s taken as 0.1, negative speeds as 0)."""
+    return 1.0 - (jnp.maximum(speed, 0.0) / jnp.maximum(desired_speed, 0.1)) ** delta
 
 
 def mobil_accepts(
@@ -114,11 +124,13 @@ def mobil_accepts(
 def idm_from_params(
     params: EnvParams,
     speed: jax.Array,
-    desired: jax.Array,
+    desired: jax.Array | None,
     gap: jax.Array,
     approach: jax.Array,
+    free: jax.Array | None = None,
 ) -> jax.Array:
-    """``idm_acceleration`` with the gains of ``params`` (m/s², arguments in m and m/s)."""
+    """``idm_acceleration`` with the gains of ``params`` (m/s², arguments in m and m/s);
+    ``free``, if given, is the precomputed ``idm_free_term`` (``desired`` is then unused)."""
     return idm_acceleration(
         speed,
         desired,
@@ -129,6 +141,7 @@ def idm_from_params(
         min_gap=params.idm_min_gap,
         time_headway=params.idm_time_headway,
         delta=params.idm_delta,
+        free=free,
     )
 
 
@@ -203,9 +216,10 @@ def _scene_with_ego(
     )
 
 
-def _idm_behind(params: EnvParams, scene: _Scene, leader, gap, speed, desired_speed):
+def _idm_behind(params: EnvParams, scene: _Scene, leader, gap, speed, desired_speed, free=None):
     """IDM acceleration (m/s²) at ``speed`` behind scene entry ``leader`` (-1: none)."""
-    return idm_from_params(params, speed, desired_speed, gap, speed - _gather(scene.v, leader, 0.0))
+    approach = speed - _gather(scene.v, leader, 0.0)
+    return idm_from_params(params, speed, desired_speed, gap, approach, free)
 
 
 def _mobil_lane_changes(
@@ -217,6 +231,7 @@ def _mobil_lane_changes(
     scene: _Scene,
     in_lane: Neighbours,
     accel_old: jax.Array,
+    free: jax.Array,
     settled: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
     """MOBIL decisions towards the left (+1) and right (-1) lanes.
@@ -230,6 +245,8 @@ def _mobil_lane_changes(
         scene: the scene with the ego.
         in_lane: neighbours of every scene entry in its own lane.
         accel_old: (N,) IDM accelerations without a change, m/s².
+        free: (N + 1,) ``idm_free_term`` of every scene entry (it does not depend on the
+            leader, so the followers' accelerations before and after a change share it).
         settled: (N,) bool, the vehicle drives along its lane centre.
 
     Returns:
@@ -241,11 +258,12 @@ def _mobil_lane_changes(
     decide = traffic.valid & settled & (traffic.decision_timer <= 0.0) & (traffic.speed > 1.0)
     of, of_gap = in_lane.follower[:n], in_lane.follower_gap[:n]
     own_lead, own_gap = in_lane.leader[:n], in_lane.leader_gap[:n]
-    v_of, des_of = _gather(scene.v, of, 0.0), _gather(scene.desired, of, 1.0)
+    # A missing follower (-1) reads speed 0 and free term 1 = 1 - (0 / v0)^δ.
+    v_of, free_of = _gather(scene.v, of, 0.0), _gather(free, of, 1.0)
     # Old follower: behind this vehicle now, behind this vehicle's leader after the change.
-    a_of_old = idm_from_params(params, v_of, des_of, of_gap, v_of - traffic.speed)
+    a_of_old = idm_from_params(params, v_of, None, of_gap, v_of - traffic.speed, free_of)
     gap_of_new = jnp.where(own_lead >= 0, of_gap + own_gap + traffic.length, 2 * FAR_M)
-    a_of_new = _idm_behind(params, scene, own_lead, gap_of_new, v_of, des_of)
+    a_of_new = _idm_behind(params, scene, own_lead, gap_of_new, v_of, None, free_of)
 
     def candidate(offset: int):
         target = traffic.lane + offset
@@ -256,10 +274,10 @@ def _mobil_lane_changes(
         nf, nf_gap = nb.follower[:n], nb.follower_gap[:n]
         a_new = _idm_behind(params, scene, lead, lead_gap, traffic.speed, lane_speeds[target])
         # New follower: behind the new leader now, behind this vehicle after the change.
-        v_nf, des_nf = _gather(scene.v, nf, 0.0), _gather(scene.desired, nf, 1.0)
+        v_nf, free_nf = _gather(scene.v, nf, 0.0), _gather(free, nf, 1.0)
         gap_nf_old = jnp.where(lead >= 0, nf_gap + lead_gap + traffic.length, 2 * FAR_M)
-        a_nf_old = _idm_behind(params, scene, lead, gap_nf_old, v_nf, des_nf)
-        a_nf_new = idm_from_params(params, v_nf, des_nf, nf_gap, v_nf - traffic.speed)
+        a_nf_old = _idm_behind(params, scene, lead, gap_nf_old, v_nf, None, free_nf)
+        a_nf_new = idm_from_params(params, v_nf, None, nf_gap, v_nf - traffic.speed, free_nf)
         has_nf, has_of = nf >= 0, of >= 0
         accept = mobil_accepts(
             a_new,
@@ -412,7 +430,10 @@ def step_traffic(
         in_lane, neighbours(scene.links, scene.s, scene.length, road_lib.lane_index(road, scene.d))
     )
     n = traffic.s.shape[0]
-    accel_old = _idm_behind(params, scene, own.leader, own.leader_gap, scene.v, scene.desired)[:n]
+    free = idm_free_term(scene.v, scene.desired, params.idm_delta)
+    accel_old = _idm_behind(
+        params, scene, own.leader, own.leader_gap, scene.v, scene.desired, free
+    )[:n]
 
     # 3. MOBIL lane changes, only from a settled pose. The lateral reference point is the middle
     # of the rear bumper: a turning body pivots about its rear, so the rear never swings out of
@@ -422,7 +443,7 @@ def step_traffic(
         jnp.abs(rel_heading) < 0.02
     )
     changes, new_lane = _mobil_lane_changes(
-        config, params, road, lane_speeds, traffic, scene, in_lane, accel_old, settled
+        config, params, road, lane_speeds, traffic, scene, in_lane, accel_old, free, settled
     )
 
     # 4. Two vehicles changing into the same lane next to each other: only the lower index goes.
