@@ -88,3 +88,23 @@ def test_the_cli_exits_2_on_a_refusal(tmp_path, monkeypatch, capsys):
     assert "Too big: asap_rl." in captured.err
     assert "asap_rl" in captured.out  # the per-stage table came first
     assert not (tmp_path / "r" / "config.json").exists()
+
+
+def test_dagger_rounds_add_their_labels_to_the_actor_stage():
+    from asap_jax.priors import DaggerConfig
+
+    cfg = preset("cpu")
+    base = {n.stage: n for n in memory.pipeline_needs(cfg)}
+    dagger = DaggerConfig(rounds=3, episodes=256, max_decisions=100)
+    more = {n.stage: n for n in memory.pipeline_needs(cfg.replace(dagger=dagger))}
+    labels = 3 * 256 * 100
+    assert "76,800 DAgger labels" in more["actor"].detail
+    assert more["actor"].bytes > base["actor"].bytes
+    env, params = cfg.make_env()
+    scene = jax.eval_shape(lambda k: env.reset_state(k, params), jax.random.PRNGKey(0))
+    scene_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(scene))
+    per_example = np.prod(env.observation_shape) * 4 + scene_bytes + 4 * 4
+    rollout = 2 * 256 * 100 * (scene_bytes + 11 * 7 * 4)
+    assert more["actor"].bytes - base["actor"].bytes == labels * per_example + rollout
+    # Every other stage is unchanged.
+    assert all(more[s].bytes == base[s].bytes for s in base if s != "actor")
