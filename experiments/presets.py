@@ -336,13 +336,15 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
     ``cpu``: the whole pipeline on a 2-core CPU in well under an hour: vector observations and
     128-128 MLPs (SAC on the BEV is compute-bound on a CPU: about 1 update/s), a 3-block road
     (about 250 m, the first 200 m with dense traffic), the time limit as a terminal (as the
-    original; the vector observation carries the remaining time), 512 perturbed rule-expert
-    episodes.
+    original; the vector observation carries the remaining time) that costs what a crash does
+    (−5; the original's costs nothing), 512 perturbed rule-expert episodes, 60 RL chunks (60k
+    updates per seed).
     ``cpu-bev``: the ``cpu`` preset learning from the paper's observation on a CPU: the 5-channel
     BEV of the same 100 m × 100 m at 64 × 64 (1.5625 m/px), the ``patch`` networks (one
     space-to-depth encoder shared by actor and critics, critic gradient only), scene replay,
-    and 20 of the 30 RL chunks (20k updates per seed) to stay within 90 minutes. The time limit
-    stays a terminal, as in the original, although the image does not show the remaining time.
+    and 20 RL chunks (20k updates per seed) to stay within 90 minutes. The time limit stays a
+    terminal, as in the original, although the image does not show the remaining time, and
+    costs nothing (the original's reward).
     ``smoke``: seconds per stage, for tests and CI (tiny road, few vehicles, tiny budgets).
     """
     if name not in PRESETS:
@@ -374,7 +376,7 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
         return paper
     if name in ("cpu", "cpu-bev"):
         cpu_train = TrainConfig(
-            num_chunks=30,
+            num_chunks=60,
             iterations_per_chunk=250,
             num_envs=16,
             updates_per_iteration=4,
@@ -387,6 +389,12 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
         cpu = paper.replace(
             preset="cpu",
             env=envs.HighwayConfig(num_blocks=3, timeout_is_terminal=True),
+            # Under the original's rewards a timeout costs only the last few progress rewards
+            # (road completion 0.97 at the time limit), so SAC settled for following slow
+            # traffic and timed out in a quarter of the episodes; a timeout costs what a crash
+            # does here. The vector observation carries the remaining time, so the penalty is
+            # one the agent can see coming (README: the pipeline).
+            env_params=EnvParamsOverrides(reward_timeout=-5.0),
             demo_episodes=512,
             demo_max_steps=1000,
             rule_expert=RuleExpertConfig(noise_std=0.2),
@@ -404,10 +412,12 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
         if name == "cpu":
             return cpu
         bev = envs.BEVConfig(size_px=64, meters_per_px=100.0 / 64)
-        # A BEV update costs ~2x an MLP one: 20 of the 30 chunks keep the preset in 90 min.
+        # A BEV update costs ~2x an MLP one: 20 chunks keep the preset in 90 min. The image
+        # does not show the remaining time, so the BEV keeps the original's free timeout.
         return cpu.replace(
             preset="cpu-bev",
             env=dataclasses.replace(cpu.env, observation="bev", bev=bev),
+            env_params=EnvParamsOverrides(),
             sac=SACConfig(architecture="patch"),
             train=dataclasses.replace(cpu_train, num_chunks=20),
         )
@@ -476,6 +486,12 @@ def junction_preset(name: str, scenario: str) -> JunctionPipelineConfig:
     train = dataclasses.replace(
         highway.train, eval_max_steps=170, eval_every_chunks=5, eval_episodes=16
     )
+    if name == "cpu":
+        # The highway cpu preset's timeout penalty and 60 RL chunks were measured on the
+        # highway only; the junctions keep the original's rewards and 30 chunks (their
+        # pipelines already take over an hour) until they are measured there.
+        train = dataclasses.replace(train, num_chunks=30)
+        base["env_params"] = EnvParamsOverrides()
     base.update(
         demo_max_steps=1700,
         eval_max_decisions=170,

@@ -247,7 +247,7 @@ def _with_observation(pipeline: PipelineConfig, name: str, observation: str) -> 
         return pipeline.replace(env=env, sac=dataclasses.replace(pipeline.sac, architecture="mlp"))
     if name == "cpu":
         bev = preset("cpu-bev", pipeline.scenario)
-        return pipeline.replace(env=bev.env, sac=bev.sac)
+        return pipeline.replace(env=bev.env, env_params=bev.env_params, sac=bev.sac)
     size = 16 if name == "smoke" else pipeline.env.bev.size_px
     raster = envs.BEVConfig(size_px=size, meters_per_px=100.0 / size)
     env = dataclasses.replace(pipeline.env, observation="bev", bev=raster)

@@ -247,3 +247,18 @@ def test_a_run_saved_before_dagger_resumes_as_behaviour_cloning(tmp_path):
     refining = canonical(to_jsonable(cfg.replace(dagger=DaggerConfig(rounds=3))))
     (diff,) = config_diff(saved, refining, new_unset_ok=True)
     assert diff.startswith("dagger: missing in file, now {") and "'rounds': 3" in diff
+
+
+def test_only_the_highway_cpu_preset_charges_a_timeout_as_a_crash():
+    cpu = preset("cpu")
+    assert cpu.env_params.overrides() == {"reward_timeout": -5.0}
+    assert cpu.env_params.reward_timeout == envs.EnvParams().reward_crash
+    assert cpu.env.timeout_is_terminal and cpu.env.observation == "vector"  # it sees the time
+    assert cpu.train.num_chunks == 60
+    # Not measured elsewhere: the BEV (which does not show the remaining time), the junctions
+    # and the paper's setting keep the original's free timeout.
+    for other in (preset("cpu-bev"), preset("paper"), preset("smoke")):
+        assert other.env_params.overrides() == {}, other.preset
+    for scenario in ("roundabout", "intersection"):
+        junction = preset("cpu", scenario)
+        assert junction.env_params.overrides() == {} and junction.train.num_chunks == 30
