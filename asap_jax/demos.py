@@ -171,6 +171,23 @@ def rule_driver(env: Any, expert: ExpertConfig | None = None) -> RuleDriver:
     return RuleDriver(expert, jnp.asarray(-1, jnp.int32), act)
 
 
+def _expert_step(env: Any, driver: RuleDriver, params: Any) -> Callable:
+    """One 0.1-s step of ``driver`` in ``env`` as a ``lax.scan`` body: ``((state, memory),
+    key) -> ((state, memory), (ego row (5,), action (2,), active))``, ``active`` false once
+    the episode had ended before the step."""
+    cfg = env.config
+
+    def sim(carry, key):
+        state, memory = carry
+        act_key, step_key = jax.random.split(key)
+        action, memory = driver.act(state, memory, act_key)
+        was_done = state.done
+        state, *_ = env.transition(step_key, state, lambda e: bicycle_step(cfg, e, action), params)
+        return (state, memory), (_ego_row(state), action, ~was_done)
+
+    return sim
+
+
 def collect_rule_expert(
     env: Any,
     params: Any,
@@ -209,23 +226,13 @@ def collect_rule_expert(
         validation.check_int("collect_rule_expert", name, value, lo=1)
     driver = rule_driver(env, expert)
     num_blocks = -(-max_steps // horizon)
-    cfg = env.config
+    sim = _expert_step(env, driver, params)
 
     def episode(k):
         reset_key, run_key = jax.random.split(k)
         state = env.reset_state(reset_key, params)
 
         def block(carry, bk):
-            def sim(carry, sk):
-                state, memory = carry
-                act_key, step_key = jax.random.split(sk)
-                action, memory = driver.act(state, memory, act_key)
-                was_done = state.done
-                state, *_ = env.transition(
-                    step_key, state, lambda e: bicycle_step(cfg, e, action), params
-                )
-                return (state, memory), (_ego_row(state), action, ~was_done)
-
             scene = carry[0]
             carry, out = jax.lax.scan(sim, carry, jax.random.split(bk, horizon))
             return carry, (scene, *out)
@@ -247,6 +254,12 @@ def collect_rule_expert(
         "max_steps": int(num_blocks * horizon),
     }
     return _finish(states, controls, active, success, scenes, horizon, meta)
+
+
+def _reset_batch(skill_env: Any, params: Any, key: jax.Array, num: int) -> tuple[Any, Any]:
+    """``num`` episodes' first scenes and observations, from the keys ``split(key, num)``."""
+    states = jax.vmap(skill_env.reset_state, in_axes=(0, None))(jax.random.split(key, num), params)
+    return states, jax.vmap(skill_env.observe, in_axes=(0, None))(states, params)
 
 
 def collect_skill_agent(
@@ -278,11 +291,7 @@ def collect_skill_agent(
 
     def run(k):
         reset_key, run_key = jax.random.split(k)
-        states0 = jax.vmap(skill_env.reset_state, in_axes=(0, None))(
-            jax.random.split(reset_key, num_episodes), params
-        )
-
-        obs0 = jax.vmap(skill_env.observe, in_axes=(0, None))(states0, params)
+        states0, obs0 = _reset_batch(skill_env, params, reset_key, num_episodes)
 
         def body(carry, sk):
             state, obs = carry
@@ -355,31 +364,17 @@ def make_relabeller(
     validation.check_int("make_relabeller", "max_decisions", max_decisions, lo=1)
     driver = rule_driver(skill_env, expert)
     horizon = skill_env.horizon
-    cfg = skill_env.config
+    sim = _expert_step(skill_env, driver, params)
 
     def label(state, k):
         """The expert's ``horizon`` steps from ``state``: (T, 5) rows, (T, 2) controls, (T,)
         active, and whether the copy ended without a crash or leaving the road."""
-
-        def sim(carry, sk):
-            st, memory = carry
-            act_key, step_key = jax.random.split(sk)
-            action, memory = driver.act(st, memory, act_key)
-            was_done = st.done
-            st, *_ = skill_env.transition(
-                step_key, st, lambda e: bicycle_step(cfg, e, action), params
-            )
-            return (st, memory), (_ego_row(st), action, ~was_done)
-
         (end, _), out = jax.lax.scan(sim, (state, driver.memory0), jax.random.split(k, horizon))
         return (*out, ~end.crashed & ~end.out_of_road)
 
     def run(policy_params, k):
         reset_key, run_key = jax.random.split(k)
-        states0 = jax.vmap(skill_env.reset_state, in_axes=(0, None))(
-            jax.random.split(reset_key, num_episodes), params
-        )
-        obs0 = jax.vmap(skill_env.observe, in_axes=(0, None))(states0, params)
+        states0, obs0 = _reset_batch(skill_env, params, reset_key, num_episodes)
 
         def work(carry, dk):
             state, obs = carry
