@@ -392,14 +392,14 @@ def make_relabeller(
             active = active & visited[:, None]
             return (nxt, obs), (state, rows, controls, active, clean, visited)
 
+        # Once every episode has ended, the decisions left cost nothing (the branch is
+        # skipped) and label nothing (``visited`` is false).
+        shapes = jax.eval_shape(work, (states0, obs0), run_key)[1]
+
+        def idle(carry, dk):
+            return carry, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
         def body(carry, dk):
-            # Once every episode has ended, the decisions left cost nothing (the branch is
-            # skipped) and label nothing (``visited`` is false).
-            shapes = jax.eval_shape(work, carry, dk)[1]
-            idle = lambda carry, dk: (
-                carry,
-                jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes),
-            )
             return jax.lax.cond(jnp.all(carry[0].done), idle, work, carry, dk)
 
         (final, _), out = jax.lax.scan(

@@ -273,6 +273,11 @@ def interruption_message(ctx: Context | None, err: KeyboardInterrupt) -> str:
                 f"interrupted during {stage}; its newest checkpoint is {latest}; rerun with "
                 "--resume to continue"
             )
+    if ctx is not None and ctx.stage_kept:
+        return (
+            f"interrupted during {stage}; {ctx.stage_kept} are kept (and finished stages); "
+            "rerun with --resume to continue from them"
+        )
     return (
         f"interrupted during {stage}; nothing of this stage was saved (finished stages are "
         "kept); rerun with --resume to continue"

@@ -38,9 +38,7 @@ register_added_setting(
 # DAgger joined the pipeline after runs were made: a saved pipeline configuration without
 # ``dagger`` pretrained its actor by behaviour cloning alone.
 register_added_setting(
-    "dagger",
-    {"episodes": 256, "label_noise_std": 0.0, "max_decisions": None, "rounds": 0},
-    lambda config: "actor_pretrain" in config,
+    "dagger", dataclasses.asdict(DaggerConfig(rounds=0)), lambda config: "actor_pretrain" in config
 )
 
 PresetName = Literal["smoke", "cpu", "cpu-bev", "paper"]

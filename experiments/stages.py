@@ -104,6 +104,8 @@ class Context:
     timings: dict[str, float]
     stage: str = "start-up"  # the stage running now (for the interrupt message)
     stage_dir: Path | None = None  # its training folder, if it has checkpoints
+    # What the running stage has saved so far outside a checkpoint (for the interrupt message).
+    stage_kept: str | None = None
     # Devices the training stages spread their state over (None: as many as split evenly);
     # not part of the run's configuration, so a run resumes on any device count.
     devices: int | None = None
@@ -362,7 +364,7 @@ def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> An
     """
     path = ctx.run_dir / "actor_params"
     cfg = ctx.config
-    ctx.stage, ctx.stage_dir = "actor pretraining", None
+    ctx.stage, ctx.stage_dir, ctx.stage_kept = "actor pretraining", None, None
     template = fresh_actor(ctx, 3)
     if path.exists():
         params = read_params(path, template, "actor network")
@@ -390,6 +392,7 @@ def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> An
     for r in range(1, cfg.dagger.rounds + 1):
         ctx.stage = f"actor pretraining (DAgger round {r} of {cfg.dagger.rounds})"
         labels, recovered = timed(ctx, "dagger", functools.partial(dagger_round, ctx, params, r))
+        ctx.stage_kept = f"the labels of DAgger rounds 1-{r} in {ctx.run_dir / 'dagger'}"
         inputs.append(demo_observations(ctx, labels, recovered))
         actions.append(recovered["action"])
         params, history = timed(ctx, "dagger", fit)
@@ -416,6 +419,7 @@ def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> An
         write_json_atomic(ctx.run_dir / "dagger.json", rounds)
     write_json_atomic(ctx.run_dir / "actor_history.json", history)
     write_params(path, params, "actor network")
+    ctx.stage_kept = None
     return params
 
 
@@ -466,10 +470,12 @@ def dagger_round(
 
 
 def _relabeller(ctx: Context) -> Callable[[Any, jax.Array], demos_lib.Demonstrations]:
-    """The run's DAgger roll-out, compiled once for all its rounds."""
-    if "relabeller" not in ctx.cache:
-        cfg = ctx.config
-        ctx.cache["relabeller"] = demos_lib.make_relabeller(
+    """The run's DAgger roll-out, compiled once for all its rounds (keyed by the settings it
+    is built from, so a context copied with another configuration builds its own)."""
+    cfg = ctx.config
+    key = ("relabeller", cfg.dagger, cfg.eval_max_decisions, cfg.rule_expert, cfg.env, cfg.sac)
+    if key not in ctx.cache:
+        ctx.cache[key] = demos_lib.make_relabeller(
             ctx.skill_env,
             ctx.env_params,
             lambda params, obs, key: ctx.sac.act(params, obs, key, False),
@@ -477,7 +483,7 @@ def _relabeller(ctx: Context) -> Callable[[Any, jax.Array], demos_lib.Demonstrat
             max_decisions=cfg.dagger.max_decisions or cfg.eval_max_decisions,
             expert=dataclasses.replace(cfg.rule_expert, noise_std=cfg.dagger.label_noise_std),
         )
-    return ctx.cache["relabeller"]
+    return ctx.cache[key]
 
 
 def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:

@@ -19,7 +19,7 @@ from asap_jax.io import write_json_atomic
 from asap_jax.training import History
 from experiments import highway, stages
 from experiments.artifacts import read_params, recovery_sections, write_recovered
-from experiments.pipeline import RunDirError, build_context
+from experiments.pipeline import RunDirError, build_context, interruption_message
 from experiments.presets import preset
 from experiments.stages import (
     StageInterrupted,
@@ -332,7 +332,9 @@ def test_cached_demos_and_json_of_another_configuration_are_refused(smoke_ctx, t
         stage_rl(ctx, None)
 
 
-def test_dagger_rounds_refine_the_actor_and_a_stopped_stage_reuses_its_rounds(smoke_run, tmp_path):
+def test_dagger_rounds_refine_the_actor_and_a_stopped_stage_reuses_its_rounds(
+    smoke_run, tmp_path, monkeypatch
+):
     from asap_jax.demos import DemoFileError
     from asap_jax.priors import DaggerConfig
 
@@ -367,6 +369,24 @@ def test_dagger_rounds_refine_the_actor_and_a_stopped_stage_reuses_its_rounds(sm
         jax.tree_util.tree_leaves(actor), jax.tree_util.tree_leaves(again), strict=True
     ):
         np.testing.assert_array_equal(a, b)
+    # Ctrl-C in round 2: the message names the rounds kept, and nothing of round 2 is written.
+    shutil.rmtree(run_dir / "actor_params")
+    for name in ("dagger/round_2.npz", "dagger/round_2_recovered.npz"):
+        (run_dir / name).unlink()
+
+    def stopped(*_):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(stages, "_relabeller", lambda ctx: stopped)
+    ctx = build_context(cfg, run_dir, resume=True, progress=False, log=lines.append)
+    with pytest.raises(KeyboardInterrupt) as err:
+        stages.stage_actor(ctx, demos, data)
+    message = interruption_message(ctx, err.value)
+    assert "DAgger round 2 of 2" in message and "DAgger rounds 1-1" in message, message
+    assert "are kept" in message and "--resume" in message
+    assert not (run_dir / "dagger" / "round_2.npz").exists()
+    assert not (run_dir / "actor_params").exists()
+    monkeypatch.undo()
     # A round file made under other settings, or a broken one, is refused with its path.
     other = ctx.config.replace(dagger=DaggerConfig(rounds=2, episodes=4, label_noise_std=0.1))
     with pytest.raises(DemoFileError, match=r"round_1\.npz was made with another"):
