@@ -12,7 +12,8 @@ against three things:
   while changing), merging and crossing vehicles included; the nearest is the leader, with its
   speed along the path;
 * **curves**: on an arc of radius r the speed is capped at √(a_lat · r), approached with
-  ``decel_comfort`` (the fastest speed from which the ego can still slow to every cap ahead);
+  ``decel_comfort`` (the fastest speed from which the ego can still slow to every cap ahead),
+  and above a cap ahead the ego brakes at least as hard as reaching it takes;
 * **junctions**, read from the traffic's own yield tables (``envs.lanegraph.traffic_step.
   junction_view``). Within ``request_m`` of the next merge or crossing cluster of its chain the
   ego stops ``stop_margin_m`` short of it while
@@ -30,10 +31,11 @@ against three things:
 broken line that still leads to the destination without another change (``route_lc`` 0) and is
 not an edge lane of its road (their curbs are tight in the bends), when IDM behind that lane's
 leader gains ``change_gain`` over the current lane, the gaps on it are safe
-(``safe_gap_ahead_m``; ``safe_gap_behind_m`` plus ``safe_time_behind_s`` times the follower's
-closing speed) and no cluster lies within ``change_room_m``. A lane whose route needs a change
-(``route_lc`` ≠ 0) is left in that direction as soon as the gaps are safe, and the ego stops
-short of its end until then.
+(``safe_gap_ahead_m`` plus ``safe_time_ahead_s`` times the ego's closing speed on the leader
+there; ``safe_gap_behind_m`` plus ``safe_time_behind_s`` times the follower's closing speed)
+and no cluster lies within ``change_room_m``. A lane whose route needs a change (``route_lc`` ≠
+0) is left in that direction as soon as the gaps are safe, and the ego stops short of its end
+until then.
 
 ``expert_step`` is a pure function of one scene and the ``ExpertMemory`` (target lane, time
 waited), vmap for many. Random action perturbations (``noise_std``) give demonstrations their
@@ -105,6 +107,7 @@ class JunctionExpertConfig:
         change_room_m: no lane change with a cluster or the lane's end this close ahead, m.
         safe_gap_ahead_m, safe_gap_behind_m: bumper gaps needed on the target lane, m.
         safe_time_behind_s: extra gap behind per m/s of the follower's closing speed, s.
+        safe_time_ahead_s: extra gap ahead per m/s the ego closes on the leader there, s.
         noise_std: standard deviation of the Gaussian perturbation of both action components.
     """
 
@@ -134,6 +137,7 @@ class JunctionExpertConfig:
     safe_gap_ahead_m: float = 6.0
     safe_gap_behind_m: float = 5.0
     safe_time_behind_s: float = 1.5
+    safe_time_ahead_s: float = 1.5
     noise_std: float = 0.1
 
     def __post_init__(self):
@@ -157,6 +161,7 @@ _UNITS = {
         ("time_headway", "preview_time_s", "clear_gap_s", "patience_s", "conflict_dt_s"), "s"
     ),
     "safe_time_behind_s": "s",
+    "safe_time_ahead_s": "s",
     "lateral_gain": "rad/m",
     "max_heading_rad": "rad",
     "heading_gain": "rad/rad",
@@ -171,6 +176,7 @@ _ZERO_OK = (
     "clear_gap_s",
     "change_gain",
     "safe_time_behind_s",
+    "safe_time_ahead_s",
 )
 
 
@@ -322,9 +328,9 @@ def _change_lane(env, expert, state, lane, s, d, accel_here, near_cluster):
         )
         s_c, _ = project_xp(jnp, bank.lane_kind[m, safe_cand], bank.lane_geom[m, safe_cand], xy)
         ahead, v_ahead, behind, v_behind = _lane_gaps(c, traffic, cand, s_c)
-        safe = (ahead > expert.safe_gap_ahead_m) & (
-            behind > expert.safe_gap_behind_m + expert.safe_time_behind_s * (v_behind - ego.speed)
-        )
+        safe = (
+            ahead > expert.safe_gap_ahead_m + expert.safe_time_ahead_s * (ego.speed - v_ahead)
+        ) & (behind > expert.safe_gap_behind_m + expert.safe_time_behind_s * (v_behind - ego.speed))
         accel_there = _idm(expert, ego.speed, expert.desired_speed, ahead, ego.speed - v_ahead)
         gain = accel_there - accel_here
         mandatory = need == direction
@@ -437,6 +443,11 @@ def expert_step(
     allowed = jnp.sqrt(caps**2 + 2.0 * expert.decel_comfort * offsets)
     desired = jnp.minimum(jnp.minimum(expert.desired_speed, jnp.min(allowed)), c.ego_max_speed)
     accel = _idm(expert, ego.speed, desired, gap, ego.speed - lead_v)
+    # IDM only eases off above its desired speed; the deceleration that reaches every cap ahead
+    # is applied as such, so the ego enters a bend at its cap instead of a lag behind it.
+    over = caps < ego.speed
+    reach = (jnp.minimum(caps, ego.speed) ** 2 - ego.speed**2) / (2.0 * (offsets + 1.0))
+    accel = jnp.minimum(accel, jnp.min(jnp.where(over, reach, FAR_M)))
 
     # Junctions.
     front, rear = s_t + front_m, s_t - front_m

@@ -1,8 +1,9 @@
 """The junction expert (``envs.junction.expert``): its settings are checked, on a small batch
-of roundabout episodes with the demonstrations' perturbation it arrives above a floor, and the
-vector observation's route preview shows the path it drives.
+of roundabout episodes with the demonstrations' perturbation it arrives above a floor, above a
+bend's speed cap it brakes hard enough to reach it, and the vector observation's route preview
+shows the path it drives.
 
-Over 256 episodes it arrives in 85 % with 4 % collisions (README); the floor here is one
+Over 256 episodes it arrives in 86 % with 3 % collisions (README); the floor here is one
 fixed-seed batch of 8, deterministic on one machine, so it catches a regression, not a small
 drift."""
 
@@ -18,6 +19,7 @@ import pytest
 import envs
 from envs import ego as ego_lib
 from envs.junction import expert as expert_lib
+from envs.lanegraph.geometry import LANE_ARC, LANE_STRAIGHT, lane_pose
 
 EPISODES = 8
 
@@ -98,3 +100,43 @@ def test_the_route_preview_shows_where_the_expert_drives(scenario):
     errors = np.abs(predicted - actual)
     assert np.median(errors) < 0.3 and np.quantile(errors, 0.9) < 1.0, np.quantile(errors, 0.9)
     assert np.all(np.sign(predicted[bends]) == np.sign(actual[bends]))
+
+
+def _straight_before_tight_bend(bank):
+    """(map, route index, straight lane, its length, bend radius) of the tightest bend that a
+    straight route lane runs into."""
+    best = None
+    for m in range(bank.lane_kind.shape[0]):
+        for q in range(int(bank.ego_route_num[m])):
+            for lane in np.asarray(bank.road_lanes[m, bank.ego_route[m, q]]):
+                nxt = int(bank.route_next[m, 0, lane]) if lane >= 0 else -1
+                if lane < 0 or nxt < 0 or bank.lane_kind[m, lane] != LANE_STRAIGHT:
+                    continue
+                if bank.lane_kind[m, nxt] == LANE_ARC:
+                    r = float(bank.lane_geom[m, nxt, 2])
+                    if best is None or r < best[-1]:
+                        best = (m, q, int(lane), float(bank.lane_len[m, lane]), r)
+    return best
+
+
+def test_above_a_bends_cap_the_expert_brakes_as_hard_as_reaching_it_takes():
+    """10 m before a tight bend at 8.7 m/s (its cap √(a_lat·r) is about half that) the expert
+    brakes at least at (cap² − v²) / 2(distance + 1 m): IDM alone, tracking the cap profile,
+    would ease off at −0.7 m/s² and reach the bend far above its cap."""
+    env, params = envs.make("roundabout", traffic_density=0.0)
+    expert = expert_lib.JunctionExpertConfig(noise_std=0.0)
+    m, q, lane, length, radius = _straight_before_tight_bend(env.bank)
+    assert radius < 10.0, radius
+    state = env.reset_state(jax.random.key(0), params)
+    distance, speed = 10.0, 8.7
+    xy, heading = lane_pose(env.bank, m, lane, jnp.asarray(length - distance), jnp.asarray(0.0))
+    x, y = xy[0], xy[1]
+    ego = state.ego.replace(x=x, y=y, heading=heading, speed=jnp.asarray(speed))
+    state = state.replace(map_id=jnp.asarray(m, jnp.int32), route_idx=jnp.asarray(q), ego=ego)
+    action, _, _ = expert_lib.expert_step(
+        env, expert, state, expert_lib.initial_memory(), jax.random.key(1)
+    )
+    cap2 = expert.lateral_accel_max * radius
+    needed = (cap2 - speed**2) / (2.0 * (distance + 1.0))
+    accel = float(action[1]) * env.config.accel_gain
+    assert accel <= needed + 1e-3, (accel, needed)
