@@ -136,7 +136,9 @@ def evaluate(
     key: jax.Array,
     num_episodes: int,
     max_steps: int,
-) -> dict[str, jax.Array]:
+    *,
+    final_states: bool = False,
+) -> dict[str, Any]:
     """Runs ``num_episodes`` vmapped episodes to their first end or ``max_steps`` decisions.
 
     Pure and jittable (``num_episodes`` and ``max_steps`` static). Works on auto-resetting and on
@@ -150,10 +152,13 @@ def evaluate(
         key: PRNG key of the episodes.
         num_episodes: episodes (parallel envs).
         max_steps: decision budget per episode.
+        final_states: also return ``"final_state"``, each episode's state at its first end
+            (the last one reached if it did not end), with leaves of shape (num_episodes, ...),
+            e.g. to see where a collision happened.
 
     Returns:
         Per-episode arrays of shape (num_episodes,): ``return``, ``length``, ``ended`` and
-        every env metric (float32).
+        every env metric (float32); ``"final_state"`` if asked for.
     """
     reset_key, key = jax.random.split(key)
     obs, state = jax.vmap(env.reset, in_axes=(0, None))(
@@ -177,6 +182,8 @@ def evaluate(
         "length": zeros,
         "metrics": {name: zeros for name in metric_shapes},
     }
+    if final_states:
+        carry["final"] = state
 
     def cond(c):
         return (c["t"] < max_steps) & jnp.any(c["active"])
@@ -187,7 +194,17 @@ def evaluate(
             c["obs"], c["state"], act_key, step_key
         )
         active = c["active"]
+        kept = {}
+        if final_states:
+            kept["final"] = jax.tree.map(
+                lambda new, old: jnp.where(
+                    active.reshape(active.shape + (1,) * (new.ndim - 1)), new, old
+                ),
+                state,
+                c["final"],
+            )
         return {
+            **kept,
             "t": c["t"] + 1,
             "obs": obs,
             "state": state,
@@ -207,6 +224,8 @@ def evaluate(
         "ended": (~c["active"]).astype(jnp.float32),
     }
     out.update(c["metrics"])
+    if final_states:
+        out["final_state"] = c["final"]
     return out
 
 
@@ -230,7 +249,8 @@ def make_evaluator(
     max_steps: int,
     *,
     compiler_options: dict[str, Any] | None = None,
-) -> Callable[[PyTree, jax.Array], dict[str, np.ndarray]]:
+    final_states: bool = False,
+) -> Callable[[PyTree, jax.Array], dict[str, Any]]:
     """A compiled evaluator of one policy family, reused for every parameter set.
 
     Args:
@@ -239,6 +259,7 @@ def make_evaluator(
             ``lambda p, o, k: sac.act(p, o, k, True)``.
         num_episodes, max_steps: see `evaluate`.
         compiler_options: XLA options of the compiled program.
+        final_states: also return each episode's final state (see `evaluate`).
 
     Returns:
         ``evaluator(policy_params, key) -> per-episode host arrays`` (see `evaluate`); the
@@ -253,6 +274,7 @@ def make_evaluator(
             key,
             num_episodes,
             max_steps,
+            final_states=final_states,
         )
 
     compiled = jax.jit(run, compiler_options=compiler_options)

@@ -4,7 +4,8 @@ Reads the run's ``config.json``, loads the actors of its final SAC stage (by def
 newest checkpoint that loads; ``--source final`` takes the stage's final artifact, ``--policy``
 an exported policy directory), runs ``--episodes`` held-out episodes per seed with the
 deterministic policy (tanh of the mean) and prints the five metrics. ``--out`` writes them as
-JSON, ``--gif`` draws one episode and ``--export`` writes each seed's actor as a policy
+JSON, ``--gif`` draws one episode, ``--collisions`` writes where each collision happened and
+``--export`` writes each seed's actor as a policy
 directory (``asap_jax.policy.load_policy`` rebuilds it from disk alone). Only the actor is
 built and read: no trainer, critic, optimiser or replay state.
 """
@@ -28,6 +29,7 @@ from asap_jax.io import write_json_atomic
 from asap_jax.policy import Policy, actor_template, load_policy, make_policy, save_policy
 from asap_jax.skill_env import SkillEnv
 from asap_jax.training import TrainConfig
+from experiments.collisions import collision_records, summarise_collisions
 from experiments.presets import PRESETS, SCENARIOS, PipelineConfig, preset
 from experiments.summary import SUMMARY_METRICS, record_episode, summarise
 
@@ -52,6 +54,9 @@ class EvaluateArgs:
         out: write the results as JSON here.
         gif: draw one episode into this GIF.
         export: write each evaluated actor as a policy directory ``<export>/seed_<i>``.
+        collisions: write every collision's scene (``experiments.collisions``: the ego's speed,
+            the step of its last skill, the nearest vehicle in its frame) as JSON here, and
+            print their counts.
     """
 
     run: Path
@@ -63,6 +68,7 @@ class EvaluateArgs:
     out: Path | None = None
     gif: Path | None = None
     export: Path | None = None
+    collisions: Path | None = None
 
     def __post_init__(self):
         if not isinstance(self.episodes, int) or self.episodes < 1:
@@ -177,10 +183,19 @@ def main(argv: list[str] | None = None) -> int:
         lambda params, obs, key: policies[0].apply(params, obs, key, True),
         args.episodes,
         cfg.eval_max_decisions,
+        final_states=args.collisions is not None,
     )
     per_seed = [
         evaluator(policy.params, jax.random.fold_in(jax.random.PRNGKey(args.seed), s))
         for s, policy in enumerate(policies)
+    ]
+    records = [
+        record
+        for s, per_episode in enumerate(per_seed)
+        if args.collisions is not None
+        for record in collision_records(
+            per_episode.pop("final_state"), per_episode, cfg.horizon, seed=s
+        )
     ]
     summary = summarise(per_seed)
     summary.update(
@@ -191,6 +206,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:>24}: {m['mean']:8.3f} ± {m['std']:.3f}")
     if args.out:
         write_json_atomic(args.out, summary)
+    if args.collisions is not None:
+        counts = summarise_collisions(records, args.episodes * len(policies), cfg.horizon)
+        write_json_atomic(args.collisions, {"summary": counts, "collisions": records})
+        print(
+            f"collisions: {counts['collisions']} of {counts['episodes']} episodes "
+            f"({counts['crashes']} crashes, {counts['out_of_road']} off the road); nearest "
+            f"vehicle at a crash ahead {counts['crash_other_ahead']}, behind "
+            f"{counts['crash_other_behind']}, beside {counts['crash_other_beside']}; crashes "
+            f"per step of the last skill {counts['crash_step_in_skill']} -> {args.collisions}"
+        )
     if args.export:
         for s, policy in enumerate(policies):
             save_policy(

@@ -84,3 +84,10 @@ def test_a_checkpoint_its_final_actors_and_an_exported_policy_evaluate_alike(tmp
     exported = summary("--policy", str(tmp_path / "policies" / "seed_0"))
     assert exported["per_seed"] == from_checkpoint["per_seed"][:1]
     assert "success" in capsys.readouterr().out
+    # Asking where the collisions were changes no metric, and lists every one of them.
+    found = tmp_path / "collisions.json"
+    assert summary("--collisions", str(found))["per_seed"] == from_checkpoint["per_seed"]
+    listed = json.loads(found.read_text())
+    expected = round(sum(s["collision"] for s in from_checkpoint["per_seed"]))
+    assert len(listed["collisions"]) == listed["summary"]["collisions"] == expected
+    assert listed["summary"]["episodes"] == cfg.num_seeds
