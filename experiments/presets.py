@@ -334,9 +334,9 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
     ``cpu``: the whole pipeline on a 2-core CPU in well under an hour: vector observations and
     128-128 MLPs (SAC on the BEV is compute-bound on a CPU: about 1 update/s), a 3-block road
     (about 250 m, the first 200 m with dense traffic), the time limit as a terminal (as the
-    original; the vector observation carries the remaining time) that costs what a crash does
-    (−5; the original's costs nothing), 512 perturbed rule-expert episodes, 60 RL chunks (60k
-    updates per seed).
+    original; the vector observation carries the remaining time) that costs a little less than
+    a crash (−4 against −5; the original's costs nothing), 512 perturbed rule-expert episodes,
+    60 RL chunks (60k updates per seed).
     ``cpu-bev``: the ``cpu`` preset learning from the paper's observation on a CPU: the 5-channel
     BEV of the same 100 m × 100 m at 64 × 64 (1.5625 m/px), the ``patch`` networks (one
     space-to-depth encoder shared by actor and critics, critic gradient only), scene replay,
@@ -389,10 +389,11 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
             env=envs.HighwayConfig(num_blocks=3, timeout_is_terminal=True),
             # Under the original's rewards a timeout costs only the last few progress rewards
             # (road completion 0.97 at the time limit), so SAC settled for following slow
-            # traffic and timed out in a quarter of the episodes; a timeout costs what a crash
-            # does here. The vector observation carries the remaining time, so the penalty is
-            # one the agent can see coming (README: the pipeline).
-            env_params=EnvParamsOverrides(reward_timeout=-5.0),
+            # traffic and timed out in a quarter of the episodes. Here a timeout costs a little
+            # less than a crash (-5): as much, and the agent crashed twice as often as at -3
+            # to pass; -4 arrived most often of -3, -4, -5 (README: the pipeline). The vector
+            # observation carries the remaining time, so it is a penalty the agent sees coming.
+            env_params=EnvParamsOverrides(reward_timeout=-4.0),
             demo_episodes=512,
             demo_max_steps=1000,
             rule_expert=RuleExpertConfig(noise_std=0.2),

@@ -249,10 +249,10 @@ def test_a_run_saved_before_dagger_resumes_as_behaviour_cloning(tmp_path):
     assert diff.startswith("dagger: missing in file, now {") and "'rounds': 3" in diff
 
 
-def test_only_the_highway_cpu_preset_charges_a_timeout_as_a_crash():
+def test_only_the_highway_cpu_preset_charges_a_timeout():
     cpu = preset("cpu")
-    assert cpu.env_params.overrides() == {"reward_timeout": -5.0}
-    assert cpu.env_params.reward_timeout == envs.EnvParams().reward_crash
+    assert cpu.env_params.overrides() == {"reward_timeout": -4.0}
+    assert envs.EnvParams().reward_crash < cpu.env_params.reward_timeout < 0  # a crash is worse
     assert cpu.env.timeout_is_terminal and cpu.env.observation == "vector"  # it sees the time
     assert cpu.train.num_chunks == 60
     # Not measured elsewhere: the BEV (which does not show the remaining time), the junctions
