@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     for name in SUMMARY_METRICS:
         m = summary["metrics"][name]
-        print(f"{name:>24}: {m['mean']:8.3f} ± {m['std']:.3f}")
+        print(f"{name:>24}: {m['mean']:8.3f} ± {m['std']:.3f} (std. error {m['sem']:.3f})")
     if args.out:
         write_json_atomic(args.out, summary)
     if args.collisions is not None:

@@ -274,9 +274,11 @@ def print_table(summary: dict) -> None:
     table.add_column("metric")
     table.add_column("mean", justify="right")
     table.add_column("std", justify="right")
+    table.add_column("std. error", justify="right")
     for name in SUMMARY_METRICS:
         m = summary["metrics"][name]
-        table.add_row(name, f"{m['mean']:.3f}", f"{m['std']:.3f}")
+        sem = f"{m['sem']:.3f}" if "sem" in m else "-"  # not in a summary written before it
+        table.add_row(name, f"{m['mean']:.3f}", f"{m['std']:.3f}", sem)
     Console().print(table)
     wall = summary["wall_clock_s"]
     print("wall clock per stage (s): " + ", ".join(f"{k} {v:.0f}" for k, v in wall.items()))

@@ -150,6 +150,11 @@ SUMMARY_METRICS = ("return", *METRIC_NAMES, "length", "ended")
 def summarise(per_seed: list[dict[str, np.ndarray]]) -> dict[str, Any]:
     """Mean and std over all evaluation episodes of all seeds, plus per-seed means.
 
+    Every metric gets ``mean``, ``std`` (over episodes), ``sem`` (the standard error of the mean
+    over episodes, std with one degree of freedom over √n; 0 for one episode) and
+    ``std_over_seeds``. The standard error says how far another held-out set of as many
+    episodes may land: for a success rate near 0.8 over 300 episodes it is about 0.023.
+
     Args:
         per_seed: one `asap_jax.acting.evaluate` result (per-episode arrays) per seed.
     """
@@ -157,9 +162,11 @@ def summarise(per_seed: list[dict[str, np.ndarray]]) -> dict[str, Any]:
     for name in SUMMARY_METRICS:
         values = np.concatenate([np.asarray(r[name], np.float64) for r in per_seed])
         seed_means = [float(np.mean(r[name])) for r in per_seed]
+        n = values.size
         out["metrics"][name] = {
             "mean": float(values.mean()),
             "std": float(values.std()),
+            "sem": float(values.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
             "std_over_seeds": float(np.std(seed_means)),
         }
     for r in per_seed:

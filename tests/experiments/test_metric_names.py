@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import envs
 from asap_jax import acting
@@ -25,3 +26,16 @@ def test_the_pipeline_the_comparison_and_the_reports_use_the_evaluators_names():
     assert set(arena.FINAL_METRICS) <= names  # the comparison's final.json
     logged = jax.eval_shape(acting.summarise_episodes, per_episode)  # eval/<name> in training
     assert set(logged) == names | {"return_std"}
+
+
+def test_the_summary_gives_mean_spread_and_standard_error():
+    ones = {name: np.ones(2, np.float32) for name in summary.SUMMARY_METRICS}
+    seeds = [dict(ones, success=np.array([1.0, 0.0])), dict(ones, success=np.array([1.0, 1.0]))]
+    out = summary.summarise(seeds)
+    success = out["metrics"]["success"]
+    assert success["mean"] == 0.75 and success["std"] == np.sqrt(0.1875)
+    assert np.isclose(success["sem"], np.std([1, 0, 1, 1], ddof=1) / 2.0)
+    assert success["std_over_seeds"] == 0.25
+    assert [s["success"] for s in out["per_seed"]] == [0.5, 1.0]
+    single = summary.summarise([{name: np.ones(1) for name in summary.SUMMARY_METRICS}])
+    assert single["metrics"]["success"]["sem"] == 0.0
