@@ -78,6 +78,21 @@ def _before(saved: dict, key: Any) -> tuple[bool, Any]:
     return False, None
 
 
+def strip_added_settings(config: Any) -> Any:
+    """``config`` (JSON-able) without the registered added settings that hold the value a
+    configuration saved before them had in effect: what such a configuration looked like then
+    (a new object; the input is not changed)."""
+    if isinstance(config, list):
+        return [strip_added_settings(v) for v in config]
+    if not isinstance(config, dict):
+        return config
+    out = {k: strip_added_settings(v) for k, v in config.items()}
+    for name, before, applies in _ADDED_SETTINGS:
+        if name in out and applies(config) and out[name] == before:
+            del out[name]
+    return out
+
+
 def fill_added_settings(saved: Any) -> Any:
     """``saved`` (JSON-able) with every registered added setting it lacks set to the value
     its configuration had in effect (a new object; the input is not changed)."""
@@ -154,7 +169,9 @@ def check_fingerprint(
             f"{path} was written by an older version of asap-jax (no configuration "
             f"fingerprint); delete it to {redo}."
         )
-    if stored["fingerprint"] == fingerprint(sections):
+    # A file written before a registered setting existed matches the settings that reproduce it.
+    accepted = (fingerprint(sections), fingerprint(strip_added_settings(sections)))
+    if stored["fingerprint"] in accepted:
         return
     diff = config_diff(stored.get("config"), canonical(sections))
     raise error(

@@ -41,6 +41,14 @@ register_added_setting(
     "dagger", dataclasses.asdict(DaggerConfig(rounds=0)), lambda config: "actor_pretrain" in config
 )
 
+# The junction expert's closing-speed term for the gap ahead of a lane change came later: a saved
+# junction expert without ``safe_time_ahead_s`` needed the fixed gap alone. (Its braking for the
+# speed caps of bends changed at the same time and is no setting: a resumed run whose
+# demonstrations are not yet collected collects them with it.)
+register_added_setting(
+    "safe_time_ahead_s", 0.0, lambda config: "conflict_margin_m" in config and "noise_std" in config
+)
+
 PresetName = Literal["smoke", "cpu", "cpu-bev", "paper"]
 PRESETS: tuple[str, ...] = typing.get_args(PresetName)
 ScenarioName = Literal["highway", "roundabout", "intersection"]

@@ -249,6 +249,33 @@ def test_a_run_saved_before_dagger_resumes_as_behaviour_cloning(tmp_path):
     assert diff.startswith("dagger: missing in file, now {") and "'rounds': 3" in diff
 
 
+def test_a_junction_run_saved_before_the_lane_change_closing_term_resumes_with_it_off():
+    from asap_jax.files import (
+        FileValidationError,
+        canonical,
+        check_fingerprint,
+        config_diff,
+        fingerprint,
+    )
+    from asap_jax.io import to_jsonable
+    from experiments.artifacts import demos_sections
+
+    cfg = preset("smoke", "roundabout")
+    saved = canonical(to_jsonable(cfg))
+    del saved["rule_expert"]["safe_time_ahead_s"]
+    (diff,) = config_diff(saved, canonical(to_jsonable(cfg)), new_unset_ok=True)
+    assert diff == "rule_expert.safe_time_ahead_s: missing in file, now 1.5"
+    before = cfg.replace(rule_expert=dataclasses.replace(cfg.rule_expert, safe_time_ahead_s=0.0))
+    assert config_diff(saved, canonical(to_jsonable(before)), new_unset_ok=True) == []
+    # Its demonstrations, fingerprinted without the setting, are that configuration's.
+    old_sections = demos_sections(cfg)
+    del old_sections["rule_expert"]["safe_time_ahead_s"]
+    stored = {"fingerprint": fingerprint(old_sections), "config": old_sections}
+    check_fingerprint("demos.npz", stored, demos_sections(before), redo="recollect them")
+    with pytest.raises(FileValidationError, match=r"safe_time_ahead_s: missing in file, now 1\.5"):
+        check_fingerprint("demos.npz", stored, demos_sections(cfg), redo="recollect them")
+
+
 def test_only_the_highway_cpu_preset_charges_a_timeout():
     cpu = preset("cpu")
     assert cpu.env_params.overrides() == {"reward_timeout": -4.0}
