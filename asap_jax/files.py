@@ -78,33 +78,41 @@ def _before(saved: dict, key: Any) -> tuple[bool, Any]:
     return False, None
 
 
+def _each_dict(config: Any, edit: Callable[[dict], None]) -> Any:
+    """A copy of JSON-able ``config`` with ``edit`` applied in place to every dict, innermost
+    first."""
+    if isinstance(config, list):
+        return [_each_dict(v, edit) for v in config]
+    if not isinstance(config, dict):
+        return config
+    out = {k: _each_dict(v, edit) for k, v in config.items()}
+    edit(out)
+    return out
+
+
 def strip_added_settings(config: Any) -> Any:
     """``config`` (JSON-able) without the registered added settings that hold the value a
     configuration saved before them had in effect: what such a configuration looked like then
     (a new object; the input is not changed)."""
-    if isinstance(config, list):
-        return [strip_added_settings(v) for v in config]
-    if not isinstance(config, dict):
-        return config
-    out = {k: strip_added_settings(v) for k, v in config.items()}
-    for name, before, applies in _ADDED_SETTINGS:
-        if name in out and applies(config) and out[name] == before:
-            del out[name]
-    return out
+
+    def strip(d: dict) -> None:
+        for name, before, applies in _ADDED_SETTINGS:
+            if name in d and applies(d) and d[name] == before:
+                del d[name]
+
+    return _each_dict(config, strip)
 
 
 def fill_added_settings(saved: Any) -> Any:
     """``saved`` (JSON-able) with every registered added setting it lacks set to the value
     its configuration had in effect (a new object; the input is not changed)."""
-    if isinstance(saved, list):
-        return [fill_added_settings(v) for v in saved]
-    if not isinstance(saved, dict):
-        return saved
-    out = {k: fill_added_settings(v) for k, v in saved.items()}
-    for name, before, applies in _ADDED_SETTINGS:
-        if name not in out and applies(out):
-            out[name] = before
-    return out
+
+    def fill(d: dict) -> None:
+        for name, before, applies in _ADDED_SETTINGS:
+            if name not in d and applies(d):
+                d[name] = before
+
+    return _each_dict(saved, fill)
 
 
 def config_diff(
