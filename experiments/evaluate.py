@@ -4,10 +4,10 @@ Reads the run's ``config.json``, loads the actors of its final SAC stage (by def
 newest checkpoint that loads; ``--source final`` takes the stage's final artifact, ``--policy``
 an exported policy directory), runs ``--episodes`` held-out episodes per seed with the
 deterministic policy (tanh of the mean) and prints the five metrics. ``--out`` writes them as
-JSON, ``--gif`` draws one episode, ``--collisions`` writes where each collision happened and
-``--export`` writes each seed's actor as a policy
-directory (``asap_jax.policy.load_policy`` rebuilds it from disk alone). Only the actor is
-built and read: no trainer, critic, optimiser or replay state.
+JSON, ``--gif`` draws one episode, ``--collisions`` writes where each collision happened, and
+``--export`` writes each seed's actor as a policy directory (``asap_jax.policy.load_policy``
+rebuilds it from disk alone). Only the actor is built and read: no trainer, critic, optimiser
+or replay state.
 """
 
 from __future__ import annotations
