@@ -58,3 +58,18 @@ def test_the_summary_counts_kinds_sides_and_steps():
     assert counts["crash_median_ego_speed"] == 6.0 and counts["crash_median_other_speed"] == 4.0
     assert counts["crash_step_in_skill"] == [0, 0, 1, 0, 0, 0, 1, 0, 0, 0]
     assert summarise_collisions([], episodes=4, horizon=10)["crash_median_ego_speed"] is None
+
+
+def test_a_lane_graph_scene_is_read_as_the_highways():
+    import jax
+
+    import envs
+
+    env, params = envs.make("intersection")
+    states = jax.device_get(
+        jax.vmap(env.reset_state, (0, None))(jax.random.split(jax.random.key(0), 2), params)
+    )
+    (record,) = collision_records(states, {"collision": np.array([1.0, 0.0])}, horizon=10)
+    assert record["episode"] == 0 and record["kind"] == "out_of_road"
+    assert record["other_side"] in ("ahead", "behind", "beside")
+    assert np.isfinite([record["other_x"], record["other_y"], record["other_speed"]]).all()
