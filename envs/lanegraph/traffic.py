@@ -59,7 +59,8 @@ class GraphTrafficConfig:
         spawn_at_rest: spawn at speed 0 (MetaDrive) instead of the IDM equilibrium speed.
         ring_priority: class-0 (ring) clusters go first; False: first come, first served.
         priority_age_s: a vehicle that has waited this long is served as ring traffic, so
-            entering traffic is never starved, s.
+            entering traffic is never starved, and a blocked request keeps its place from then
+            on (younger ones let a free foe go first), s.
         left_change_stop_m: a vehicle that must change left for its route waits this much
             farther from its lane end than one that must change right, so two vehicles that
             must swap lanes never wait side by side, m.

@@ -15,7 +15,11 @@
    chain_member``). It gets the grant when it is first in line (no leader before the stop
    point), the chain's exit has room for it (the box rule), no foe of a chain member is held by a
    grant or covered by the ego, and its key (priority class, time to arrival, index) is below the
-   keys of every request on those foes. Otherwise it stops ``stop_margin_m`` before the cluster
+   keys of every request on those foes. A request that a holder blocks counts among those keys
+   only once it has waited ``priority_age_s``: until then a foe that is free to cross goes first
+   rather than leave the crossing idle. A vehicle asks only on its route lane and settled on its
+   centre (until a lane change is done it stops at its lane end, and a grant would block its
+   foes for nothing). Otherwise it stops ``stop_margin_m`` before the cluster
    (IDM behind a standing obstacle, and its advance is clamped there). A grant is held until the
    vehicle's next cluster is no longer in the chain, i.e. until its rear has left the chain.
 
@@ -29,7 +33,9 @@
    *No circular wait.* A holder waits only for its leaders, never for a foe, and the box rule
    keeps a holder from entering a chain it could not leave; a vehicle without a grant waits for
    holders (which leave) or for a lower key (which gets its grant on this very step unless it is
-   itself blocked by a holder). Routes end at the map's boundaries, so every queue drains.
+   itself blocked by a holder). Routes end at the map's boundaries, so every queue drains; a
+   blocked request older than ``priority_age_s`` keeps its place, so no one is overtaken for
+   ever.
 4. **Lane-end stop**: a vehicle that must still change lane for its route stops before its lane
    end (one changing left ``left_change_stop_m`` earlier, so two vehicles that must swap lanes
    never wait side by side).
@@ -326,7 +332,8 @@ def _junctions(
     standing = (jx >= 0) & (_gather(all_v, jx, 0.0) < 1.0)
     room = ~standing | (space > length + params.idm_min_gap)
     # A vehicle that must still change lane for its route asks once it is on the right lane.
-    asking = valid & ~holding & (nxt >= 0) & ~entered & (stop_dist < c.lookahead_m) & (lc_need == 0)
+    settled = (lc_need == 0) & (jnp.abs(state.d) <= c.settled_m)
+    asking = valid & ~holding & (nxt >= 0) & ~entered & (stop_dist < c.lookahead_m) & settled
     queued = asking & first_in_line & room
     eligible = queued & ~blocked
     # Ring traffic first; a vehicle kept waiting longer than ``priority_age_s`` joins it.
@@ -336,8 +343,11 @@ def _junctions(
     t_arrive = jnp.maximum(stop_dist, 0.0) / jnp.maximum(v, 1.0) - state.stopped_time
     t_q = jnp.clip((t_arrive + 300.0) * 50.0, 0, 2**16 - 1)
     key = (klass.astype(jnp.int32) << 30) | (t_q.astype(jnp.int32) << 14) | ids
-    # Blocked requests keep their place: a later vehicle cannot overtake one that waits.
-    key = jnp.where(queued, key, KEY_BIG)
+    # A blocked request keeps its place once it has waited ``priority_age_s``: until then a
+    # foe that is free to go may go first (the crossing is idle otherwise); from then on no
+    # later vehicle overtakes it, so no one waits for ever.
+    keeps_place = ~blocked | (state.stopped_time > c.priority_age_s)
+    key = jnp.where(queued & keeps_place, key, KEY_BIG)
     best = (
         jnp.full((num_c + 1,), KEY_BIG)
         .at[jnp.where(chain >= 0, chain, num_c)]

@@ -3,7 +3,7 @@ of roundabout episodes with the demonstrations' perturbation it arrives above a 
 bend's speed cap it brakes hard enough to reach it, and the vector observation's route preview
 shows the path it drives.
 
-Over 256 episodes it arrives in 86 % with 3 % collisions (README); the floor here is one
+Over 256 episodes it arrives in 86 % with 4 % collisions (README); the floor here is one
 fixed-seed batch of 8, deterministic on one machine, so it catches a regression, not a small
 drift."""
 

@@ -181,15 +181,14 @@ def test_yield_rule_keeps_traffic_apart(fuzzed):
     assert np.all(np.isfinite(np.asarray(traj.x)))
 
 
-@pytest.mark.xfail(
-    reason="waiting, not a circular wait: entries of a 6-lane roundabout and the foes of a "
-    "6-lane X's 78-m left turns can wait 30-55 s in 60 s of dense traffic "
-    "(benchmarks/graph_traffic.py); every vehicle still gets through (no test seed deadlocks)",
-    strict=False,
-)
-def test_no_vehicle_stands_still_longer_than_30_s(fuzzed):
+def test_no_vehicle_stands_still_longer_than_30_s(world, fuzzed):
     _, traj = fuzzed
-    assert float(jnp.max(jnp.where(traj.valid, traj.stopped_time, 0.0))) <= 30.0
+    longest = float(jnp.max(jnp.where(traj.valid, traj.stopped_time, 0.0)))
+    if world[0] == "intersection" and longest > 30.0:
+        # Waiting, not a circular wait (every vehicle still gets through): the foes of a 6-lane
+        # X's 78-m left turns wait up to 44 s in 300 s of dense traffic (README).
+        pytest.xfail(f"the intersection's longest standstill is {longest:.1f} s")
+    assert longest <= 30.0
 
 
 def test_every_vehicle_inside_a_cluster_holds_a_grant(world, fuzzed):
@@ -234,6 +233,82 @@ def test_traffic_stops_behind_a_standing_ego():
     assert int(final.lane[0]) == lane and bool(final.valid[0])
     assert float(final.speed[0]) < 0.1
     assert 35.0 - 2.25 - float(final.s[0]) - 0.5 * float(final.length[0]) > 0.0
+
+
+def _three_stop_lines(bank, tables):
+    """Clusters x, y, z of map 0 where y is a foe of x and z a foe of y but not of x, each the
+    only member of its chain, each reached from an approach lane without clusters: ``[(cluster,
+    approach lane, destination)] * 3``."""
+    foe = np.asarray(tables.cluster_foe[0])
+    lane_of = np.asarray(tables.cluster_lane[0])
+    route_next = np.asarray(bank.route_next[0])
+    free = (np.asarray(tables.lane_cluster_id[0]) < 0).all(-1)
+    chain = np.asarray(tables.chain_member[0])
+    foes = [set(f[f >= 0].tolist()) for f in foe]
+
+    def approach(c):
+        for d in (0, 1):
+            for p in np.nonzero((route_next[d] == lane_of[c]) & free)[0]:
+                if (chain[d, c] >= 0).sum() == 1:
+                    return int(p), d
+        return None
+
+    clusters = [c for c in range(len(lane_of)) if lane_of[c] >= 0 and approach(c)]
+    for x in clusters:
+        for y in (c for c in clusters if x in foes[c]):
+            for z in (c for c in clusters if y in foes[c] and x not in foes[c] and c != x):
+                if x not in foes[z] and approach(y)[0] != approach(z)[0]:
+                    return [(c, *approach(c)) for c in (x, y, z)]
+    raise AssertionError("no such clusters in map 0")
+
+
+def test_a_young_blocked_request_lets_a_free_foe_go_and_an_old_one_keeps_its_place():
+    """A holds x; B waits before y (a foe of x) and came first; C waits before z, a foe of y only.
+    While B has waited less than ``priority_age_s``, C crosses the idle z; after that, C waits for
+    B, so B is not overtaken for ever. C does not ask while it is off its lane centre."""
+    config = BankConfig(scenario="intersection", num_maps=1)
+    maps = generate_maps(config)
+    bank, tables = pack_bank(maps, config), build_traffic_tables(maps)
+    (x, _, dx), (y, py, dy), (z, pz, dz) = _three_stop_lines(bank, tables)
+    lane_x = int(tables.cluster_lane[0, x])
+    base = spawn_graph_traffic(jax.random.key(0), bank, tables, 0, tables.max_spawned, PARAMS)
+    n = base.s.shape[0]
+    length = float(base.length[0])
+
+    def first3(values, fill):
+        out = np.full((n,), fill, np.asarray(values).dtype)
+        out[:3] = values
+        return jnp.asarray(out)
+
+    lanes = np.array([lane_x, py, pz], np.int32)
+    ends = np.asarray(bank.lane_len[0])[lanes[1:]] - 0.5 * length - 1.6  # fronts 1.6 m short
+    s = np.concatenate([[float(tables.lane_cluster[0, lane_x, 0, 0]) + 5.0], ends])
+    state = base.replace(
+        lane=first3(lanes, -1),
+        prev_lane=jnp.full((n,), -1, jnp.int32),
+        s=first3(s.astype(np.float32), 0.0),
+        d=jnp.zeros((n,)),
+        psi=jnp.zeros((n,)),
+        speed=first3(np.array([4.0, 0.0, 0.0], np.float32), 0.0),
+        valid=jnp.arange(n) < 3,
+        dest=first3(np.array([dx, dy, dz], np.int32), 0),
+        granted=first3(np.array([x, -1, -1], np.int32), -1),
+        lc_dir=jnp.zeros((n,), jnp.int32),
+    )
+
+    def scene(waited_b, d_c=0.0):
+        waited = state.stopped_time.at[:3].set(jnp.stack([0.0, waited_b, 0.0]))
+        st = state.replace(stopped_time=waited, d=state.d.at[2].set(d_c))
+        return step_graph_traffic(jax.random.key(0), st, bank, tables, 0, PARAMS)
+
+    step = jax.jit(scene)
+    young, old = step(5.0), step(GraphTrafficConfig().priority_age_s + 1.0)
+    assert int(young.granted[0]) == x and int(old.granted[0]) == x  # A keeps its grant
+    assert int(young.granted[1]) == -1 and int(old.granted[1]) == -1  # B is blocked by A
+    assert int(young.granted[2]) == z  # the young request lets C through
+    assert int(old.granted[2]) == -1  # the old one keeps its place
+    # A vehicle still finishing a lane change cannot move off its lane end: it does not ask.
+    assert int(step(5.0, 1.0).granted[2]) == -1
 
 
 def test_mixed_map_batch_equals_one_by_one_and_is_deterministic(world):
