@@ -8,8 +8,9 @@ per scenario at the default traffic density, each until it ends (at the latest i
 route length / 4 m/s), with the demonstrations' action perturbation ``--noise-std``. Reports
 success (arrived without a crash or leaving the road), collision, out of road and timeout
 rates, and for the timed-out episodes the share of their time the ego stood still, waited
-before a junction cluster, or followed a leader less than 10 m ahead (what kept it). The
-outcomes are the issue's expert target (success ≥ 0.9, collision ≤ 0.05 over ≥ 200 episodes).
+before a junction cluster, or followed a leader less than 10 m ahead (what kept it), and the
+outcomes on each map of the bank. The overall outcomes are the issue's expert target (success
+≥ 0.9, collision ≤ 0.05 over ≥ 200 episodes).
 Results go to ``benchmarks/results/junction_expert.json``.
 """
 
@@ -72,6 +73,17 @@ def roll_out(scenario: str, episodes: int, noise_std: float, seed: int) -> dict[
     timeout = ~arrived & ~crashed & ~oor
     share = np.asarray(kept[:, 1:], np.float64) / np.maximum(np.asarray(kept[:, :1]), 1)
     stuck = share[timeout].mean(axis=0) if timeout.any() else np.full(3, np.nan)
+    map_id = np.asarray(states.map_id)
+    by_map = {
+        str(m): {
+            "episodes": int(np.sum(map_id == m)),
+            "success": float(arrived[map_id == m].mean()),
+            "collision": float(crashed[map_id == m].mean()),
+            "out_of_road": float((oor & ~crashed)[map_id == m].mean()),
+            "timeout": float(timeout[map_id == m].mean()),
+        }
+        for m in np.unique(map_id)
+    }
     return {
         "episodes": episodes,
         "noise_std": noise_std,
@@ -83,6 +95,7 @@ def roll_out(scenario: str, episodes: int, noise_std: float, seed: int) -> dict[
         "timeout_waiting": float(stuck[1]),
         "timeout_following": float(stuck[2]),
         "seconds": seconds,
+        "by_map": by_map,
     }
 
 
@@ -118,6 +131,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
             "timeouts: stopped / waiting / following",
         ],
         rows,
+    )
+    print_table(
+        "By map (bank map id)",
+        ["scenario", "map", "episodes", "success", "collision", "out of road", "timeout"],
+        [
+            [s, m, b["episodes"], b["success"], b["collision"], b["out_of_road"], b["timeout"]]
+            for s, r in results.items()
+            for m, b in r["by_map"].items()
+        ],
     )
     write_result(args.out, {"args": dataclasses.asdict(args), "results": results})
     return results
