@@ -292,7 +292,7 @@ def junction_view(
 
 
 def _junctions(
-    c, params, bank, tables, m, state, scene, paths, lead_gap, ego, ego_ent, ids, lc_need
+    c, params, bank, tables, m, state, scene, paths, lead_gap, ego, ego_ent, ids, unsettled
 ):
     """Grants and stops of the yield rule: (new ``granted``, stop distance or FAR_M) per vehicle."""
     num_c = tables.cluster_class.shape[1]
@@ -331,9 +331,9 @@ def _junctions(
     space = sx - 0.5 * _gather(all_len, jx, 0.0) - x_s
     standing = (jx >= 0) & (_gather(all_v, jx, 0.0) < 1.0)
     room = ~standing | (space > length + params.idm_min_gap)
-    # A vehicle that must still change lane for its route asks once it is on the right lane.
-    settled = (lc_need == 0) & (jnp.abs(state.d) <= c.settled_m)
-    asking = valid & ~holding & (nxt >= 0) & ~entered & (stop_dist < c.lookahead_m) & settled
+    # A vehicle that stops at its lane end (a route lane change still to do, or one not
+    # finished) asks once it is on the right lane and settled there.
+    asking = valid & ~holding & (nxt >= 0) & ~entered & (stop_dist < c.lookahead_m) & ~unsettled
     queued = asking & first_in_line & room
     eligible = queued & ~blocked
     # Ring traffic first; a vehicle kept waiting longer than ``priority_age_s`` joins it.
@@ -483,6 +483,9 @@ def step_graph_traffic(
 
     # 3. Junctions.
     lc_need = bank.route_lc[m, dest, lane].astype(jnp.int32)
+    # A route lane change still to do, or a change not finished: the vehicle stops at its lane
+    # end (4.) and asks for no grant (3.).
+    unsettled = (lc_need != 0) | (jnp.abs(d) > c.settled_m)
     stops = []
     granted = state.granted
     if c.junction_rule == "yield":
@@ -499,12 +502,12 @@ def step_graph_traffic(
             ego,
             ego_ent,
             ids,
-            lc_need,
+            unsettled,
         )
         stops.append(wait)
 
     # 4. Lane-end stop: a route lane change still to do, or a change not finished.
-    end_stop = valid & ((lc_need != 0) | (jnp.abs(d) > c.settled_m))
+    end_stop = valid & unsettled
     early = jnp.where(lc_need < 0, c.left_change_stop_m, 0.0)
     stops.append(jnp.where(end_stop, lane_len - front - early, FAR_M))
 

@@ -253,12 +253,13 @@ def _three_stop_lines(bank, tables):
                     return int(p), d
         return None
 
-    clusters = [c for c in range(len(lane_of)) if lane_of[c] >= 0 and approach(c)]
+    ways = {c: approach(c) for c in range(len(lane_of)) if lane_of[c] >= 0}
+    clusters = [c for c, way in ways.items() if way]
     for x in clusters:
         for y in (c for c in clusters if x in foes[c]):
             for z in (c for c in clusters if y in foes[c] and x not in foes[c] and c != x):
-                if x not in foes[z] and approach(y)[0] != approach(z)[0]:
-                    return [(c, *approach(c)) for c in (x, y, z)]
+                if x not in foes[z] and ways[y][0] != ways[z][0]:
+                    return [(c, *ways[c]) for c in (x, y, z)]
     raise AssertionError("no such clusters in map 0")
 
 
