@@ -111,6 +111,7 @@ class JunctionEnv:
         check_max_vehicles(self.tables, self.max_vehicles)
         self.traffic_config = GraphTrafficConfig(junction_rule=c.junction_rule, dt=c.dt)
         self._road_images = None
+        self._lane_touch_s = None
         if c.observation != "vector":
             self.road_images  # noqa: B018  (built now, not inside the first traced step)
 
@@ -157,6 +158,18 @@ class JunctionEnv:
                     self.maps, resolution_m_per_px=self.config.road_image_resolution_m
                 )
         return self._road_images
+
+    @property
+    def lane_touch_s(self) -> jax.Array:
+        """(M, L, 2) float32: the span of ``s`` along each lane (m) over which an ego driving
+        its centre line touches a prohibited line (``events.centred_touch_s``; (FAR_M, −FAR_M)
+        if never). Built on first use; the expert keeps off such lanes."""
+        if self._lane_touch_s is None:
+            with jax.ensure_compile_time_eval():
+                self._lane_touch_s = events_lib.centred_touch_s(
+                    self.bank, self.config.ego_length_m, self.config.ego_width_m
+                )
+        return self._lane_touch_s
 
     # ------------------------------------------------------------------ reset
 

@@ -33,18 +33,24 @@ MetaDrive 0.2.4 / ASAP-RL's rules (``reference/scenarios.md`` §1.6, §3.5), for
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
+from envs.geometry import box_corners
 from envs.junction.route import RouteLocation, lane_surface
 from envs.lanegraph.bank import MapBank
 from envs.lanegraph.geometry import (
     LANE_ARC,
+    LANE_PAD,
     LINE_CONTINUOUS,
     LINE_SIDE,
+    heading_xp,
     pose_xp,
     project_xp,
 )
+from envs.neighbours import FAR_M
 
 LINE_TOUCH_TOL_M = 0.05  # a footprint corner this close to a prohibited line touches it, m
 NUM_LINE_CANDIDATES = 24  # lanes whose lines are tested exactly against the footprint
@@ -161,6 +167,48 @@ def touches_line(
         _, lanes = jax.lax.top_k(-jnp.min(dist, axis=-1), num_candidates)
     hits = _edges_touch(kind[lanes], geom[lanes], length[lanes], line_d[lanes], corners)
     return jnp.any(hits & prohibited[lanes])
+
+
+def centred_touch_s(
+    bank: MapBank, length_m: float, width_m: float, spacing_m: float = 0.5
+) -> jax.Array:
+    """Where a car driving a lane's centre line would touch a prohibited line.
+
+    A ``length_m`` × ``width_m`` footprint is centred on each lane's centre line, aligned with
+    it, every ``spacing_m`` along ``0 ≤ s ≤ len``, and tested with ``touches_line`` against every
+    line of the map. Most lanes are clear, but two kinds are not: a tight arc whose inner curb
+    the footprint's straight side cuts (the sagitta, module docstring), and a roundabout ring's
+    outer lane that passes the start of an exit's yellow centre line on maps with many lanes
+    and a small exit radius.
+
+    Args:
+        bank: the map bank.
+        length_m, width_m: the footprint, m.
+        spacing_m: sample spacing along each lane, m.
+
+    Returns:
+        (M, L, 2) float32, the first and the last sampled ``s`` (m) at which the footprint
+        touches a line; ``(FAR_M, −FAR_M)`` where it never does and for padding lanes.
+    """
+    num = math.ceil(float(jnp.max(bank.lane_len)) / spacing_m) + 1
+    offsets = jnp.arange(num, dtype=jnp.float32) * spacing_m
+    size = jnp.asarray(length_m, jnp.float32), jnp.asarray(width_m, jnp.float32)
+
+    def one_lane(m, lane):
+        kind, geom = bank.lane_kind[m, lane], bank.lane_geom[m, lane]
+        s = jnp.minimum(offsets, bank.lane_len[m, lane])
+        xy, _ = pose_xp(jnp, kind, geom, s, jnp.zeros_like(s))
+        heading = heading_xp(jnp, kind, geom, s)
+        corners = box_corners(xy[:, 0], xy[:, 1], heading, *size)  # (S, 4, 2)
+        touch = jax.vmap(lambda c: touches_line(bank, m, c))(corners)
+        touch = touch & (kind != LANE_PAD)
+        return jnp.stack(
+            [jnp.min(jnp.where(touch, s, FAR_M)), jnp.max(jnp.where(touch, s, -FAR_M))]
+        )
+
+    lanes = jnp.arange(bank.lane_kind.shape[1])
+    per_map = lambda m: jax.lax.map(lambda lane: one_lane(m, lane), lanes)
+    return jax.jit(lambda: jax.lax.map(per_map, jnp.arange(bank.lane_kind.shape[0])))()
 
 
 def off_lane(

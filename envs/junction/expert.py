@@ -20,12 +20,17 @@ against three things:
   1. a **committed holder** of a foe of its cluster chain (inside its cluster, or too close to
      it to stop comfortably) is predicted to come within ``conflict_margin_m`` of the ego: both
      are advanced ``conflict_steps`` × ``conflict_dt_s`` ahead, the holder at its speed along
-     its own route lanes, the ego accelerating at ``accel_max`` along its chain, each body
-     covered by three circles; uncommitted holders and requests stop for the ego once it covers
-     its cluster (the traffic's rule), so they are not waited for; or
+     its own route lanes, the ego accelerating at ``accel_max`` along its chain but never
+     faster than the curve caps allow, each body covered by three circles; uncommitted holders
+     and requests stop for the ego once it covers its cluster (the traffic's rule), so they are
+     not waited for; or
   2. out of courtesy, for at most ``patience_s`` of standing, a vehicle asking for a foe reaches
      it less than ``clear_gap_s`` after the ego would, unless the ego is on the ring (priority
      class 0) and the other enters it (class 1).
+
+  Once inside its cluster (too late to stop before it) the ego still brakes at
+  ``decel_comfort`` for a committed holder that rule 1 predicts it would meet, when braking
+  keeps it clear: it then stands before the zone they share while the holder passes.
 
 **Lane changes** pass slow traffic, MOBIL-like: on a settled ego, to a neighbour lane across a
 broken line that still leads to the destination without another change (``route_lc`` 0) and is
@@ -35,7 +40,11 @@ leader gains ``change_gain`` over the current lane, the gaps on it are safe
 there; ``safe_gap_behind_m`` plus ``safe_time_behind_s`` times the follower's closing speed)
 and no cluster lies within ``change_room_m``. A lane whose route needs a change (``route_lc`` ≠
 0) is left in that direction as soon as the gaps are safe, and the ego stops short of its end
-until then.
+until then. So is a lane whose centre line, within ``scan_m`` along its route, brings the
+ego's body onto a prohibited line (``JunctionEnv.lane_touch_s``: a roundabout ring's outer
+lane passing the start of an arm's yellow centre line), for a neighbour that does not; such
+lanes are never chosen to pass. A change under way is given up, while the ego's centre is
+still on its lane, when a gap on the target lane closes below half the safe one.
 
 ``expert_step`` is a pure function of one scene and the ``ExpertMemory`` (target lane, time
 waited), vmap for many. Random action perturbations (``noise_std``) give demonstrations their
@@ -250,19 +259,25 @@ def _circles(xy, heading, length, width):
     return centres, radius
 
 
-def _holder_conflict(env, expert, state, view, foes, ego_path, times):
-    """Whether a committed holder of a foe cluster comes within ``conflict_margin_m`` of the
-    ego along their predicted paths: the ego's ``ego_path`` (xy (T, 2), heading (T,)) at
-    ``times`` (T,) s, each holder at its speed along its own route lanes."""
-    c, bank, m, traffic = env.config, env.bank, state.map_id, state.traffic
+class _Holders(NamedTuple):
+    """The committed holders of foe clusters and the circles covering their predicted bodies."""
+
+    relevant: jax.Array  # (N,) bool
+    centres: jax.Array  # (N, T, 3, 2) m
+    radius: jax.Array  # (N, T) m
+
+
+def _committed_holders(env, expert, state, view, foes, times):
+    """The holders of a foe cluster (``foes`` (Jc, F)) that are committed (inside their cluster
+    or too close to it to stop comfortably), each advanced at its speed along its own route
+    lanes to ``times`` (T,) s."""
+    bank, m, traffic = env.bank, state.map_id, state.traffic
     braking = traffic.speed**2 / (2.0 * expert.decel_comfort) + expert.commit_margin_m
     committed = view.entered | (view.stop_dist < braking)
     holds = jnp.any(
         (view.held_chain[:, :, None, None] == foes[None, None]) & (foes[None, None] >= 0),
         axis=(1, 2, 3),
     )
-    relevant = traffic.valid & committed & holds  # (N,)
-
     lanes, starts = jax.vmap(lambda lane, dest: route_lib.route_chain(bank, m, lane, dest))(
         jnp.maximum(traffic.lane, 0), traffic.dest
     )  # (N, 3)
@@ -270,25 +285,48 @@ def _holder_conflict(env, expert, state, view, foes, ego_path, times):
     pts, heading, _, _ = jax.vmap(lambda ln, st, uu: route_lib.chain_pose(bank, m, ln, st, uu))(
         lanes, starts, u
     )
-    h_c, h_r = _circles(pts, heading, traffic.length[:, None], traffic.width[:, None])
+    centres, radius = _circles(pts, heading, traffic.length[:, None], traffic.width[:, None])
+    return _Holders(traffic.valid & committed & holds, centres, radius)
+
+
+def _meets(env, expert, holders, ego_path):
+    """Whether a committed holder comes within ``conflict_margin_m`` of the ego driving
+    ``ego_path`` (xy (T, 2) m, heading (T,) rad, at the holders' instants)."""
+    c = env.config
     e_len = jnp.asarray(c.ego_length_m, jnp.float32)
     e_c, e_r = _circles(ego_path[0], ego_path[1], e_len, jnp.asarray(c.ego_width_m, jnp.float32))
     # (N, T, 3, 3) circle-pair distances.
-    d = jnp.linalg.norm(h_c[:, :, :, None, :] - e_c[None, :, None, :, :], axis=-1)
-    close = d < h_r[:, :, None, None] + e_r + expert.conflict_margin_m
-    return jnp.any(relevant[:, None, None, None] & close)
+    d = jnp.linalg.norm(holders.centres[:, :, :, None, :] - e_c[None, :, None, :, :], axis=-1)
+    close = d < holders.radius[:, :, None, None] + e_r + expert.conflict_margin_m
+    return jnp.any(holders.relevant[:, None, None, None] & close)
 
 
-def _must_wait(env, expert, state, nxt, t_in, ego_path, times, impatient):
-    """Whether the ego waits before cluster ``nxt``, which it reaches in ``t_in`` s, driving
-    ``ego_path`` (see ``_holder_conflict``); an ``impatient`` ego waits for committed holders
-    only."""
+def _plan_path(expert, v0, offsets, caps, v_max, accel):
+    """Distances (T,) m the ego covers at ``conflict_dt_s`` spacing from speed ``v0`` (m/s),
+    changing speed at ``accel`` (m/s², negative to brake, never below 0) and never above
+    ``v_max`` or the curve caps: at each instant at most the fastest speed from which it can
+    still slow to every cap ahead (``caps`` (W,) m/s at path ``offsets`` (W,) m)."""
+    dt = expert.conflict_dt_s
+
+    def body(carry, _):
+        u, v = carry
+        # The limit at the end of the interval: every cap passed in it is one.
+        room = offsets - u - v * dt
+        reach = jnp.sqrt(caps**2 + 2.0 * expert.decel_comfort * jnp.maximum(room, 0.0))
+        limit = jnp.minimum(jnp.min(jnp.where(offsets >= u, reach, FAR_M)), v_max)
+        v_next = jnp.clip(v + accel * dt, 0.0, limit)
+        return (u + 0.5 * (v + v_next) * dt, v_next), u
+
+    _, u = jax.lax.scan(body, (jnp.zeros(()), v0), None, length=expert.conflict_steps)
+    return u
+
+
+def _must_wait(env, expert, state, view, nxt, foes, t_in, held, impatient):
+    """Whether the ego waits before cluster ``nxt`` (its foes ``foes`` (Jc, F)), which it
+    reaches in ``t_in`` s; ``held``: a committed holder would meet it if it went now
+    (``_meets``); the other holders stop for the ego once it covers its cluster. An
+    ``impatient`` ego waits for committed holders only."""
     m, traffic, tables = state.map_id, state.traffic, env.tables
-    view = junction_view(traffic, env.bank, tables, m, config=env.traffic_config)
-    foes = foe_clusters(tables, m, nxt)  # (Jc, F)
-    # Committed holders (inside their cluster, or too close to stop comfortably) go on; the
-    # others stop for the ego once it covers its cluster.
-    held = _holder_conflict(env, expert, state, view, foes, ego_path, times)
     # Courtesy: wait for a vehicle asking for a foe that arrives first (the ring goes first).
     asks_foe = jnp.any(
         (view.next_cluster[:, None, None] == foes[None]) & (foes[None] >= 0), axis=(1, 2)
@@ -305,11 +343,22 @@ def _must_wait(env, expert, state, nxt, t_in, ego_path, times, impatient):
     return (nxt >= 0) & (held | jnp.any(first))
 
 
+def _touch_ahead(env, expert, m, lane, s):
+    """Whether driving the centre line of ``lane``'s route chain from ``s`` (m) touches a
+    prohibited line within the next ``scan_m`` (``JunctionEnv.lane_touch_s``)."""
+    lanes, starts = route_lib.route_chain(env.bank, m, lane)
+    span = env.lane_touch_s[m, jnp.maximum(lanes, 0)]  # (3, 2) first, last
+    first, last = starts + span[:, 0] - s, starts + span[:, 1] - s
+    return jnp.any((lanes >= 0) & (last >= 0.0) & (first <= expert.scan_m))
+
+
 def _change_lane(env, expert, state, lane, s, d, accel_here, near_cluster):
     """The lane to change to (``lane`` to stay) and whether the lane's route needs a change."""
     c, bank, m, ego, traffic = env.config, env.bank, state.map_id, state.ego, state.traffic
     safe_lane = jnp.maximum(lane, 0)
     need = bank.route_lc[m, 0, safe_lane].astype(jnp.int32)  # −1 left, +1 right, 0 none
+    # A lane whose centre line touches a prohibited line ahead is left for a clear neighbour.
+    escape = (need == 0) & (lane >= 0) & _touch_ahead(env, expert, m, safe_lane, s)
     settled = (jnp.abs(d) < 0.4) & (lane >= 0)
     room = bank.lane_len[m, safe_lane] - s
     xy = jnp.stack([ego.x, ego.y])
@@ -333,8 +382,9 @@ def _change_lane(env, expert, state, lane, s, d, accel_here, near_cluster):
         ) & (behind > expert.safe_gap_behind_m + expert.safe_time_behind_s * (v_behind - ego.speed))
         accel_there = _idm(expert, ego.speed, expert.desired_speed, ahead, ego.speed - v_ahead)
         gain = accel_there - accel_here
-        mandatory = need == direction
-        optional = (need == 0) & no_more & inner & (gain > best_gain) & ~near_cluster
+        clear = ~_touch_ahead(env, expert, m, safe_cand, s_c)
+        mandatory = (need == direction) | (escape & no_more & clear)
+        optional = (need == 0) & no_more & inner & clear & (gain > best_gain) & ~near_cluster
         ok = (cand >= 0) & broken & routed & settled & safe & (room > 0.5 * expert.change_room_m)
         take = ok & (mandatory | optional)
         best = jnp.where(take, cand, best)
@@ -454,29 +504,43 @@ def expert_step(
     nxt, lo, entered = next_cluster(env.tables, m, lanes, starts, front, rear)
     dist = lo - front - expert.stop_margin_m
     t_in = _travel_time(ego.speed, lo - front, expert.accel_max, desired)
-    # The ego's path if it goes now: accelerating at accel_max up to the desired speed.
+    # The ego's path if it goes now (accelerating at accel_max under the curve caps) and if it
+    # brakes now (at decel_comfort).
     times = jnp.arange(expert.conflict_steps) * expert.conflict_dt_s
-    v_plan = jnp.minimum(ego.speed + expert.accel_max * times, jnp.maximum(desired, ego.speed))
-    travelled = jnp.concatenate(
-        [jnp.zeros(1), jnp.cumsum(0.5 * (v_plan[1:] + v_plan[:-1]) * expert.conflict_dt_s)]
-    )
-    plan_xy, plan_heading, _, _ = route_lib.chain_pose(bank, m, lanes, starts, s_t + travelled)
+    v_max = min(expert.desired_speed, c.ego_max_speed)
+    go = _plan_path(expert, ego.speed, offsets, caps, v_max, expert.accel_max)
+    brake = _plan_path(expert, ego.speed, offsets, caps, v_max, -expert.decel_comfort)
+    go_path = route_lib.chain_pose(bank, m, lanes, starts, s_t + go)[:2]
+    view = junction_view(traffic, bank, env.tables, m, config=env.traffic_config)
+    foes = foe_clusters(env.tables, m, nxt)  # (Jc, F)
     impatient = memory.waited_s > expert.patience_s
     near = (nxt >= 0) & ~entered & (dist < expert.request_m)
-    wait = near & _must_wait(
-        env, expert, state, nxt, t_in, (plan_xy, plan_heading), times, impatient
-    )
+    holders = _committed_holders(env, expert, state, view, foes, times)
+    held = _meets(env, expert, holders, go_path)
+    wait = near & _must_wait(env, expert, state, view, nxt, foes, t_in, held, impatient)
+    # Inside its cluster the ego still yields to a committed holder it would meet if it went
+    # on, when braking now keeps it clear (it stands before the shared zone).
+    brake_path = route_lib.chain_pose(bank, m, lanes, starts, s_t + brake)[:2]
+    inside = (nxt >= 0) & entered & held & ~_meets(env, expert, holders, brake_path)
     waited = jnp.where(wait, memory.waited_s + jnp.where(ego.speed < 0.5, c.dt, 0.0), 0.0)
     stop = _idm(expert, ego.speed, desired, jnp.maximum(dist, 0.0) + expert.min_gap, ego.speed)
     stop = jnp.where(dist < 0.5, -c.accel_gain, stop)
     accel = jnp.where(wait, jnp.minimum(accel, stop), accel)
+    accel = jnp.where(inside, jnp.minimum(accel, -expert.decel_comfort), accel)
+    wait = wait | inside
 
     # Lane changes (decided when settled on the target lane).
     near_cluster = (nxt >= 0) & (lo - s_t < expert.change_room_m) & ~entered
     new_target, needs_change = _change_lane(
         env, expert, state, target, s_t, loc.d, accel, near_cluster
     )
-    target = jnp.where(changing, target, new_target)
+    # A change under way is given up while the ego's centre is still on its lane if the
+    # target lane's gaps close below half the safe ones (a vehicle moved in or sped up there).
+    ahead_t, v_ahead_t, behind_t, v_behind_t = _lane_gaps(c, traffic, target, s_t)
+    need_ahead = expert.safe_gap_ahead_m + expert.safe_time_ahead_s * (ego.speed - v_ahead_t)
+    need_behind = expert.safe_gap_behind_m + expert.safe_time_behind_s * (v_behind_t - ego.speed)
+    abort = changing & (lane >= 0) & ((ahead_t < 0.5 * need_ahead) | (behind_t < 0.5 * need_behind))
+    target = jnp.where(changing, jnp.where(abort, lane, target), new_target)
     # A lane whose route needs a change: stop short of its end until the change is made.
     end_dist = bank.lane_len[m, jnp.maximum(lane, 0)] - (s_c + front_m) - 2.0 * expert.stop_margin_m
     end_stop = _idm(

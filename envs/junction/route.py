@@ -14,12 +14,19 @@ in closed form on a ``MapBank``:
   ``route_idx + 1``, else on ``route_idx + 2``, else on ``route_idx − 1``; when none contains the
   centre, the same-direction lane of those roads nearest to the centre (distance to its
   centreline segment, ``on_lane`` false); −1 when no lane of those roads points within ±90°.
+  That order is over the lanes that contain the centre *before their end* (``s ≤ len``, where
+  MetaDrive's lane surface ends); a lane that contains it only by the end margin comes after all
+  of them. Past the end of its road the centre therefore moves onto the next road's lane at once,
+  as in MetaDrive. The extrapolated lane would drift away where the two roads bend apart (a
+  ring's left-turning arc and its right-turning exit): 3 m past the end of the ring's outer lane,
+  the exit's centre line lies 1.5 m to the right of that lane's extrapolation, so
+  ``out_of_route`` would fire on a car that follows its exit lane.
 * **Route index.** ``route_idx`` advances to ``k`` when the chosen lane contains the centre and
   lies on route road ``k > route_idx`` (so by at most 2 per call), and never moves otherwise: it
   never decreases. MetaDrive's extra condition ``s < 5 m`` (``CKPT_UPDATE_RANGE``) is dropped on
-  purpose: a lane of the current road is always preferred, so the next road is only chosen once
-  the centre has left the current road (4 m past its end at the latest), and a road shorter than
-  that (the 3.8-m X "extra" roads) is skipped in one call.
+  purpose: a lane of the current road is preferred while the centre is on it, so the next road
+  is only chosen once the centre has passed the current road's end, and a road shorter than
+  one step's travel can be skipped in one call.
 * **Route Frenet.** ``s_route = ego_route_cum[route_idx] + s`` with ``s`` projected on route road
   ``route_idx``'s middle lane ``int(n/2)`` (MetaDrive's ``navi_distance`` lane), and ``d_route`` =
   distance from lane 0's left edge toward the right (0 … n·w across the road), MetaDrive's
@@ -168,8 +175,12 @@ def localize(
         heading,
     )
     contains, same = contains & valid, same & valid
-    # |d| ≤ w/2 + 0.6 < 3 m, so rank·10 + |d| orders by road preference first, then by |d|.
-    rank = jnp.asarray(_WINDOW_RANK, jnp.float32)[:, None]
+    # |d| ≤ w/2 + 0.6 < 3 m, so rank·10 + |d| orders by road preference first, then by |d|; a
+    # lane containing the centre only past its end ranks after every road (ranks 4 … 7).
+    length = bank.lane_len[map_id, safe]
+    rank = jnp.asarray(_WINDOW_RANK, jnp.float32)[:, None] + jnp.where(
+        s <= length, 0.0, float(len(ROUTE_WINDOW))
+    )
     contain_score = jnp.where(contains, 10.0 * rank + jnp.abs(d), jnp.inf).ravel()
     near_score = jnp.where(same, dist, jnp.inf).ravel()
     best_contain, best_near = jnp.argmin(contain_score), jnp.argmin(near_score)

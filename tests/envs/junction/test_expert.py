@@ -1,9 +1,9 @@
 """The junction expert (``envs.junction.expert``): its settings are checked, on a small batch
 of roundabout episodes with the demonstrations' perturbation it arrives above a floor, above a
-bend's speed cap it brakes hard enough to reach it, and the vector observation's route preview
-shows the path it drives.
+bend's speed cap it brakes hard enough to reach it, the path it plans for its conflict test
+keeps under the caps, and the vector observation's route preview shows the path it drives.
 
-Over 256 episodes it arrives in 86 % with 4 % collisions (README); the floor here is one
+Over 256 episodes it arrives in 92 % with 2 % collisions (README); the floor here is one
 fixed-seed batch of 8, deterministic on one machine, so it catches a regression, not a small
 drift."""
 
@@ -140,3 +140,23 @@ def test_above_a_bends_cap_the_expert_brakes_as_hard_as_reaching_it_takes():
     needed = (cap2 - speed**2) / (2.0 * (distance + 1.0))
     accel = float(action[1]) * env.config.accel_gain
     assert accel <= needed + 1e-3, (accel, needed)
+
+
+def test_the_planned_path_keeps_under_the_curve_caps_and_brakes_to_a_stop():
+    """``_plan_path``, the ego's path in the conflict test: accelerating, it slows to a 4-m/s
+    cap 20 m ahead before reaching it and stays under it there; braking at 3 m/s² from 6 m/s,
+    it stops after v²/2b = 6 m."""
+    expert = expert_lib.JunctionExpertConfig()
+    dt = expert.conflict_dt_s
+    offsets = jnp.arange(80) * 0.5
+    caps = jnp.where(offsets >= 20.0, 4.0, 1e4)
+    go = np.asarray(expert_lib._plan_path(expert, jnp.float32(6.0), offsets, caps, 9.0, 2.0))
+    speed = np.diff(go) / dt  # mean speed over each interval
+    assert np.all(np.diff(go) >= 0.0)
+    assert speed[0] > 6.0  # it accelerates first
+    capped = (go[:-1] >= 20.0) & (go[1:] <= 39.0)  # the caps end with the 40-m scan
+    assert capped.sum() >= 3
+    assert np.all(speed[capped] <= 4.0 + 1e-4)
+    brake = np.asarray(expert_lib._plan_path(expert, jnp.float32(6.0), offsets, caps, 9.0, -3.0))
+    np.testing.assert_allclose(brake[-1], 6.0**2 / (2 * 3.0), atol=1e-4)
+    np.testing.assert_allclose(brake[-1], brake[-4], atol=1e-6)  # standing

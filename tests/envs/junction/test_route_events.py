@@ -11,7 +11,13 @@ import pytest
 
 from envs.geometry import box_corners
 from envs.highway.config import HighwayConfig
-from envs.junction.events import arrived, out_of_road, time_limit_steps, touches_line
+from envs.junction.events import (
+    arrived,
+    centred_touch_s,
+    out_of_road,
+    time_limit_steps,
+    touches_line,
+)
 from envs.junction.route import RouteLocation, initial_location, localize
 from envs.lanegraph import LINE_BROKEN, LINE_CONTINUOUS, LINE_SIDE, build_bank
 from envs.lanegraph.bank import BLOCK_CODES
@@ -378,3 +384,60 @@ def test_route_index_advances_by_at_most_two_roads_and_never_back(banks, host, f
         else:
             # Route road q + 3 is outside the window: nothing contains the centre, no advance.
             assert loc.route_idx[i] == q and not loc.on_lane[i], where
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_just_past_a_road_end_the_next_route_road_takes_over(banks, host, fns, scenario):
+    """1 m along the lane that continues a route road's lane, the centre is localized there and
+    the route index advances, although the extrapolated lane before it still contains it (the
+    4-m end margin): MetaDrive's lane surface ends at the lane's end."""
+    bank, nb = banks[scenario], host[scenario]
+    rows, expect = [], []
+    for m in range(bank.num_maps):
+        roads = route_roads(nb, m)
+        for q in range(len(roads) - 1):
+            for lane in road_lanes(nb, m, roads[q]):
+                nxt = int(nb.route_next[m, 0, lane])
+                if nxt < 0 or nb.lane_road[m, nxt] != roads[q + 1] or len(rows) == BATCH:
+                    continue
+                xy, heading = pose(nb, m, nxt, 1.0)
+                s, d = project_xp(np, nb.lane_kind[m, lane], nb.lane_geom[m, lane], xy)
+                if s - nb.lane_len[m, lane] > 4.0 or abs(d) > 0.5 * nb.lane_width[m, lane]:
+                    continue  # only where the lane before still contains the centre
+                rows.append((m, q, xy, heading))
+                expect.append((nxt, q + 1))
+    assert len(rows) == BATCH
+    loc, _, _ = run_batch(fns["evaluate"], bank, rows)
+    for i, (lane, idx) in enumerate(expect):
+        assert loc.lane[i] == lane and loc.route_idx[i] == idx and loc.on_lane[i], (scenario, i)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_lane_touch_spans_agree_with_the_footprint_test(banks, host, scenario):
+    """``centred_touch_s``: at the first and last s it reports, an ego centred on the lane
+    touches a prohibited line, and 1 m outside that span it does not; the lanes that touch are
+    roundabout ring lanes (a ring's outer lane passing an arm's yellow line), never a lane of
+    the intersection maps."""
+    bank, nb = banks[scenario], host[scenario]
+    spans = np.asarray(centred_touch_s(bank, EGO_LENGTH_M, EGO_WIDTH_M))
+    touching = spans[..., 0] <= spans[..., 1]
+    if scenario == "intersection":
+        assert not touching.any()
+        return
+    assert touching.any()
+    rows, expect = [], []
+    for m, lane in zip(*np.nonzero(touching), strict=True):
+        first, last = spans[m, lane]
+        road = nb.lane_road[m, lane]
+        assert lane == road_lanes(nb, m, road)[-1]  # the outer lane
+        assert (nb.lane_lines[m, lane] == LINE_BROKEN).all()  # a ring arc R_i
+        for s, touch in ((first, True), (last, True), (first - 1.0, False), (last + 1.0, False)):
+            if 0.0 <= s <= nb.lane_len[m, lane]:
+                rows.append((int(m), *pose(nb, m, lane, float(s))))
+                expect.append(touch)
+    got = [
+        bool(footprint_touches(bank, m, jnp.asarray(xy, jnp.float32), jnp.float32(h), 24))
+        for m, xy, h in rows
+    ]
+    assert got == expect
