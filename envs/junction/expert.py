@@ -343,6 +343,14 @@ def _must_wait(env, expert, state, view, nxt, foes, t_in, held, impatient):
     return (nxt >= 0) & (held | jnp.any(first))
 
 
+def _change_gaps(expert, v, v_ahead, v_behind):
+    """The bumper gaps (m) a lane change needs ahead of and behind the ego at speed ``v``, to
+    vehicles at ``v_ahead`` and ``v_behind`` there (m/s)."""
+    ahead = expert.safe_gap_ahead_m + expert.safe_time_ahead_s * (v - v_ahead)
+    behind = expert.safe_gap_behind_m + expert.safe_time_behind_s * (v_behind - v)
+    return ahead, behind
+
+
 def _touch_ahead(env, expert, m, lane, s):
     """Whether driving the centre line of ``lane``'s route chain from ``s`` (m) touches a
     prohibited line within the next ``scan_m`` (``JunctionEnv.lane_touch_s``)."""
@@ -377,9 +385,8 @@ def _change_lane(env, expert, state, lane, s, d, accel_here, near_cluster):
         )
         s_c, _ = project_xp(jnp, bank.lane_kind[m, safe_cand], bank.lane_geom[m, safe_cand], xy)
         ahead, v_ahead, behind, v_behind = _lane_gaps(c, traffic, cand, s_c)
-        safe = (
-            ahead > expert.safe_gap_ahead_m + expert.safe_time_ahead_s * (ego.speed - v_ahead)
-        ) & (behind > expert.safe_gap_behind_m + expert.safe_time_behind_s * (v_behind - ego.speed))
+        need_ahead, need_behind = _change_gaps(expert, ego.speed, v_ahead, v_behind)
+        safe = (ahead > need_ahead) & (behind > need_behind)
         accel_there = _idm(expert, ego.speed, expert.desired_speed, ahead, ego.speed - v_ahead)
         gain = accel_there - accel_here
         clear = ~_touch_ahead(env, expert, m, safe_cand, s_c)
@@ -537,8 +544,7 @@ def expert_step(
     # A change under way is given up while the ego's centre is still on its lane if the
     # target lane's gaps close below half the safe ones (a vehicle moved in or sped up there).
     ahead_t, v_ahead_t, behind_t, v_behind_t = _lane_gaps(c, traffic, target, s_t)
-    need_ahead = expert.safe_gap_ahead_m + expert.safe_time_ahead_s * (ego.speed - v_ahead_t)
-    need_behind = expert.safe_gap_behind_m + expert.safe_time_behind_s * (v_behind_t - ego.speed)
+    need_ahead, need_behind = _change_gaps(expert, ego.speed, v_ahead_t, v_behind_t)
     abort = changing & (lane >= 0) & ((ahead_t < 0.5 * need_ahead) | (behind_t < 0.5 * need_behind))
     target = jnp.where(changing, jnp.where(abort, lane, target), new_target)
     # A lane whose route needs a change: stop short of its end until the change is made.
