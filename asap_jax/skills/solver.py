@@ -23,16 +23,22 @@ highway traffic tracks (T = 10, float32, 2 shared CPU cores):
 * Reusing each Jacobian for two LM iterations (``lm_jacobian_every=2``) leaves the paper-
   semantics errors unchanged (lane changes: 5.19 vs 5.20 cm mean) and saves about a third of
   the time (the reference semantics keep one Jacobian per iteration, see
-  :data:`asap_jax.skills.reference.REFERENCE_CONFIG`).
+  :data:`asap_jax.skills.reference.REFERENCE_CONFIG`). The default reuses it for three.
 
 On the 10,000 segments of ``python -m benchmarks.recovery``, the starts find the basin and LM
 does the rest: 12 starts (the closed-form one, a 3 × 3 grid over y_e and φ_e, two random) with
 10 LM iterations on the best one reach a lower mean error on every source (lane changes
 5.257 cm, traffic 0.645 cm) than 21 starts (a second grid level over v_e) with 6 iterations on
-the best two (5.264 / 0.648 cm), at 1.4–2× the rate. Against SLSQP on the benchmark's subset of
-300 segments the default is as accurate (1.694 vs 1.695 cm); with 6 iterations it was not
-(1.701 cm, four segments more than 1 mm worse): those segments had not converged. At
-``--seed 1`` it is 9 µm worse (1.8658 vs 1.8649 cm), from one segment in a worse local minimum.
+the best two (5.264 / 0.648 cm), at 1.4–2× the rate. With 6 iterations four of the 300
+segments SLSQP also solves stayed more than 1 mm worse than SLSQP: they had not converged.
+With 10 iterations, one Jacobian per two, one segment at ``--seed 1`` had not either (3.7 mm
+worse), so that seed's subset was 8.5 µm worse than SLSQP (1.8658 vs 1.8649 cm). The default,
+12 iterations with one Jacobian per three (4 Jacobians instead of 5), is as fast (36.2 k
+against 34.1 k segments/s on one day at seed 0) and more accurate at every seed tried: on the
+subset 3.8, 11.8 and 8.0 µm better than SLSQP at seeds 0, 1, 2 (10 iterations: 7.3 better,
+8.5 worse, 7.3 better), the worst segment at most 0.42 mm worse than SLSQP's, and a lower mean
+over all 10,000 segments (1.7702 / 1.8098 / 1.7838 against 1.7705 / 1.8106 / 1.7842 cm). 14
+iterations with one Jacobian per two fixed the same segment at 0.8× the rate.
 
 The problem enters only through an :class:`Objective` of residuals e(u): plain least squares
 (loss Σ e²) or iteratively reweighted least squares for a smoothed L1 loss.
@@ -92,9 +98,9 @@ class RecoveryConfig:
     adam_steps: int = 0
     adam_learning_rate: float = 0.05
     num_refine: int = 1
-    lm_steps: int = 10
+    lm_steps: int = 12
     lm_damping: float = 1e-3
-    lm_jacobian_every: int = 2
+    lm_jacobian_every: int = 3
     heading_weight_m_per_rad: float = 1.0
     speed_weight_s: float = 0.1
     l1_smoothing: float = 1e-3
