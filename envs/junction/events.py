@@ -176,10 +176,12 @@ def centred_touch_s(
 
     A ``length_m`` × ``width_m`` footprint is centred on each lane's centre line, aligned with
     it, every ``spacing_m`` along ``0 ≤ s ≤ len``, and tested with ``touches_line`` against every
-    line of the map. Most lanes are clear, but two kinds are not: a tight arc whose inner curb
-    the footprint's straight side cuts (the sagitta, module docstring), and a roundabout ring's
-    outer lane that passes the start of an exit's yellow centre line on maps with many lanes
-    and a small exit radius.
+    line of the map. On the default banks it finds one kind of lane: a roundabout ring's outer
+    lane that passes the start of an arm's yellow centre line (4 lanes on each of roundabout
+    maps 0–3, the ring arcs between an exit and the next entry; none on map 4 or at the
+    intersection). A tight arc
+    whose inner curb the footprint's straight side cuts (the sagitta, module docstring) would
+    be found too; no lane of those banks is that tight for the ego.
 
     Args:
         bank: the map bank.

@@ -17,10 +17,10 @@ in closed form on a ``MapBank``:
   That order is over the lanes that contain the centre *before their end* (``s ≤ len``, where
   MetaDrive's lane surface ends); a lane that contains it only by the end margin comes after all
   of them. Past the end of its road the centre therefore moves onto the next road's lane at once,
-  as in MetaDrive. The extrapolated lane would drift away where the two roads bend apart (a
-  ring's left-turning arc and its right-turning exit): 3 m past the end of the ring's outer lane,
-  the exit's centre line lies 1.5 m to the right of that lane's extrapolation, so
-  ``out_of_route`` would fire on a car that follows its exit lane.
+  as in MetaDrive. The extrapolated lane drifts away where the two roads bend apart: 3 m into a
+  roundabout exit of radius 7.2 m (map 4 of the default bank), the exit's centre line lies
+  0.68 m to the right of the ring's outer lane extrapolated, so ``out_of_route`` (beyond that
+  lane's right edge, 1.67 m from its centre) fired on a car 1 m inside its exit lane.
 * **Route index.** ``route_idx`` advances to ``k`` when the chosen lane contains the centre and
   lies on route road ``k > route_idx`` (so by at most 2 per call), and never moves otherwise: it
   never decreases. MetaDrive's extra condition ``s < 5 m`` (``CKPT_UPDATE_RANGE``) is dropped on
