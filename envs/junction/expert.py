@@ -25,8 +25,8 @@ against three things:
      and requests stop for the ego once it covers its cluster (the traffic's rule), so they are
      not waited for; or
   2. out of courtesy, for at most ``patience_s`` of standing, a vehicle asking for a foe reaches
-     it less than ``clear_gap_s`` after the ego would, unless the ego is on the ring (priority
-     class 0) and the other enters it (class 1).
+     it less than ``clear_gap_s`` after the ego would (its arrival read from the same planned
+     path), unless the ego is on the ring (priority class 0) and the other enters it (class 1).
 
   Once inside its cluster (too late to stop before it) the ego still brakes at
   ``decel_comfort`` for a committed holder that rule 1 predicts it would meet, when braking
@@ -236,16 +236,6 @@ def _lane_gaps(c, traffic, lane, s_ego):
     behind = jnp.where(on & (ds < 0), -ds - half, FAR_M)
     i, j = jnp.argmin(ahead), jnp.argmin(behind)
     return ahead[i], traffic.speed[i], behind[j], traffic.speed[j]
-
-
-def _travel_time(v0, distance, accel, v_max):
-    """Time (s) to cover ``distance`` m from speed ``v0`` accelerating at ``accel`` up to
-    ``v_max`` (m/s, m/s²)."""
-    v0 = jnp.minimum(v0, v_max)
-    d_acc = (v_max**2 - v0**2) / (2.0 * accel)
-    t_acc = (jnp.sqrt(v0**2 + 2.0 * accel * jnp.maximum(distance, 0.0)) - v0) / accel
-    t_cruise = (v_max - v0) / accel + (distance - d_acc) / v_max
-    return jnp.where(distance <= d_acc, t_acc, t_cruise)
 
 
 def _circles(xy, heading, length, width):
@@ -510,7 +500,6 @@ def expert_step(
     front, rear = s_t + front_m, s_t - front_m
     nxt, lo, entered = next_cluster(env.tables, m, lanes, starts, front, rear)
     dist = lo - front - expert.stop_margin_m
-    t_in = _travel_time(ego.speed, lo - front, expert.accel_max, desired)
     # The ego's path if it goes now (accelerating at accel_max under the curve caps) and if it
     # brakes now (at decel_comfort).
     times = jnp.arange(expert.conflict_steps) * expert.conflict_dt_s
@@ -518,6 +507,13 @@ def expert_step(
     go = _plan_path(expert, ego.speed, offsets, caps, v_max, expert.accel_max)
     brake = _plan_path(expert, ego.speed, offsets, caps, v_max, -expert.decel_comfort)
     go_path = route_lib.chain_pose(bank, m, lanes, starts, s_t + go)[:2]
+    # When the go plan reaches the cluster (past the plan's end at its last speed).
+    v_end = jnp.maximum((go[-1] - go[-2]) / expert.conflict_dt_s, MOVING_SPEED)
+    t_in = jnp.where(
+        lo - front <= go[-1],
+        jnp.interp(lo - front, go, times),
+        times[-1] + (lo - front - go[-1]) / v_end,
+    )
     view = junction_view(traffic, bank, env.tables, m, config=env.traffic_config)
     foes = foe_clusters(env.tables, m, nxt)  # (Jc, F)
     impatient = memory.waited_s > expert.patience_s
