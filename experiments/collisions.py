@@ -31,7 +31,8 @@ def collision_records(
         episode's simulation steps), ``step_in_skill`` (1..horizon), ``ego_speed`` (m/s) and,
         for the nearest valid vehicle, ``other_x``, ``other_y`` (ego frame, m), ``other_speed``
         (m/s), ``other_heading`` (rad, relative to the ego's) and ``other_side`` ("ahead",
-        "behind" or "beside"); None where no vehicle was on the map.
+        "behind" or "beside"); None where no vehicle was on the map, and for a value (or a
+        vehicle) that is not finite: a scene with NaN poses gives a record, never a NaN.
     """
     ego, traffic = final_state.ego, final_state.traffic
     ex, ey, eh = (np.asarray(a, np.float64) for a in (ego.x, ego.y, ego.heading))
@@ -40,7 +41,9 @@ def collision_records(
     cos, sin = np.cos(eh)[:, None], np.sin(eh)[:, None]
     rel_x = cos * (tx - ex[:, None]) + sin * (ty - ey[:, None])
     rel_y = -sin * (tx - ex[:, None]) + cos * (ty - ey[:, None])
-    nearest = np.argmin(np.where(valid, np.hypot(rel_x, rel_y), np.inf), axis=1)
+    # A vehicle whose pose (or the ego's) is not finite has no place in the ego's frame.
+    seen = valid & np.isfinite(rel_x) & np.isfinite(rel_y)
+    nearest = np.argmin(np.where(seen, np.hypot(rel_x, rel_y), np.inf), axis=1)
     crashed = np.asarray(final_state.crashed, bool)
     steps = np.asarray(final_state.step, np.int64)
     records = []
@@ -52,16 +55,16 @@ def collision_records(
             "kind": "crash" if crashed[e] else "out_of_road",
             "step": int(steps[e]),
             "step_in_skill": int((steps[e] - 1) % horizon + 1),
-            "ego_speed": float(ego.speed[e]),
+            "ego_speed": _finite_or_none(ego.speed[e]),
         }
-        if valid[e].any():
+        if seen[e].any():
             x, y = float(rel_x[e, j]), float(rel_y[e, j])
             turn = float(traffic.heading[e, j]) - float(eh[e])
             record.update(
                 other_x=x,
                 other_y=y,
-                other_speed=float(traffic.speed[e, j]),
-                other_heading=float((turn + np.pi) % (2 * np.pi) - np.pi),
+                other_speed=_finite_or_none(traffic.speed[e, j]),
+                other_heading=_finite_or_none((turn + np.pi) % (2 * np.pi) - np.pi),
                 other_side="ahead" if x > abs(y) else "behind" if -x > abs(y) else "beside",
             )
         else:
@@ -70,6 +73,12 @@ def collision_records(
             )
         records.append(record)
     return records
+
+
+def _finite_or_none(value: Any) -> float | None:
+    """``value`` as a float, or None where it is NaN or infinite (JSON has no such numbers)."""
+    value = float(value)
+    return value if np.isfinite(value) else None
 
 
 def summarise_collisions(
@@ -84,7 +93,7 @@ def summarise_collisions(
         1..horizon of the last skill.
     """
     crashes = [r for r in records if r["kind"] == "crash"]
-    seen = [r for r in crashes if r["other_speed"] is not None]
+    seen = [r for r in crashes if r["other_speed"] is not None and r["ego_speed"] is not None]
     out: dict[str, Any] = {
         "episodes": int(episodes),
         "collisions": len(records),

@@ -112,6 +112,14 @@ class Context:
     # Compiled programs a stage builds once and calls again (e.g. every DAgger round's).
     cache: dict[str, Any] = dataclasses.field(default_factory=dict)
 
+    def enter(self, stage: str, stage_dir: Path | None = None) -> None:
+        """Mark ``stage`` as running, with its training folder if it has checkpoints.
+
+        What an earlier stage kept outside its checkpoints is no longer its to report, so
+        ``stage_kept`` starts empty (a stage that fails leaves nothing stale for the next).
+        """
+        self.stage, self.stage_dir, self.stage_kept = stage, stage_dir, None
+
     @functools.cached_property
     def train_env(self) -> Any:
         """The auto-resetting skill-space environment the trainers use (one object, so that a
@@ -178,9 +186,9 @@ def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
     path = ctx.run_dir / "demos.npz"
     expert_dir = ctx.run_dir / "expert_rl"
     expert_train = cfg.expert_train or cfg.train
-    ctx.stage, ctx.stage_dir = "demonstrations", None
+    ctx.enter("demonstrations")
     if cfg.expert == "rl":
-        ctx.stage, ctx.stage_dir = "RL expert training", expert_dir
+        ctx.enter("RL expert training", expert_dir)
     template = ctx.env.reset_state(jax.random.PRNGKey(0), ctx.env_params)
     sections = demos_sections(cfg)
     expert_ckpts = expert_dir / "checkpoints" if cfg.expert == "rl" else None
@@ -216,7 +224,7 @@ def stage_demos(ctx: Context) -> demos_lib.Demonstrations:
         )
         if history.interrupted:
             raise StageInterrupted("RL expert training", expert_dir / "checkpoints")
-        ctx.stage, ctx.stage_dir = "demonstrations (RL expert roll-outs)", None
+        ctx.enter("demonstrations (RL expert roll-outs)")
         return demos_lib.collect_skill_agent(
             ctx.skill_env,
             ctx.env_params,
@@ -249,7 +257,7 @@ def stage_recovery(ctx: Context, demos: demos_lib.Demonstrations) -> dict[str, n
     """Stage 2: recover θ for every demonstration segment (batched, jitted)."""
     path = ctx.run_dir / "recovered.npz"
     cfg = ctx.config
-    ctx.stage, ctx.stage_dir = "recovery", None
+    ctx.enter("recovery")
     action_size = ctx.skill_env.action_size
     sections = recovery_sections(cfg, action_size)
     if path.exists():
@@ -364,7 +372,7 @@ def stage_actor(ctx: Context, demos: demos_lib.Demonstrations, data: dict) -> An
     """
     path = ctx.run_dir / "actor_params"
     cfg = ctx.config
-    ctx.stage, ctx.stage_dir, ctx.stage_kept = "actor pretraining", None, None
+    ctx.enter("actor pretraining")
     template = fresh_actor(ctx, 3)
     if path.exists():
         params = read_params(path, template, "actor network")
@@ -499,7 +507,7 @@ def stage_critic(ctx: Context, actor_params: Any) -> tuple[Any, Any]:
     path = ctx.run_dir / "critic_params"
     cfg = ctx.config
     stage_dir = ctx.run_dir / "critic"
-    ctx.stage, ctx.stage_dir = "critic pretraining", stage_dir
+    ctx.enter("critic pretraining", stage_dir)
     fresh = ctx.sac.init(jax.random.PRNGKey(cfg.seed + 4))
     template = {"critic": fresh.critic_params, "target": fresh.target_critic_params}
     train_cfg = _train_config(cfg.critic_train, cfg.critic_pretrain_updates)
@@ -575,7 +583,7 @@ def stage_rl(ctx: Context, init_state: Any, name: str = "asap_rl") -> tuple[Any,
     template = jax.vmap(lambda k: ctx.sac.init(k).actor_params)(
         jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)
     )
-    ctx.stage, ctx.stage_dir = name, ctx.run_dir / name
+    ctx.enter(name, ctx.run_dir / name)
     if final_path.exists() and history_path.exists():
         params = read_params(final_path, template, f"{name} actor networks")
         records = read_json(history_path, list)

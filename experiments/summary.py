@@ -77,7 +77,7 @@ def stage_evaluate(
     """Stage 6: held-out evaluation, summary.json, learning curves and a GIF (cached)."""
     cfg = ctx.config
     summary_path = ctx.run_dir / "summary.json"
-    ctx.stage, ctx.stage_dir = "evaluation", None
+    ctx.enter("evaluation")
     config_fp = fingerprint(to_jsonable(cfg))
     if summary_path.exists():
         summary = read_json(summary_path, dict)

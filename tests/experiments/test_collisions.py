@@ -48,6 +48,22 @@ def test_every_collision_is_described_in_the_egos_frame():
     assert alone["episode"] == 3 and alone["other_side"] is None and alone["other_x"] is None
 
 
+def test_non_finite_poses_give_records_without_nan():
+    import json
+
+    state, per_episode = _scene()
+    state.traffic.x[0, 0] = np.nan  # episode 0: the vehicle ahead has no pose; none other seen
+    state.traffic.y[2, 1] = np.inf  # episode 2 did not collide
+    state.ego.x[1], state.ego.speed[3] = np.nan, np.nan  # episode 1: the ego itself
+    records = collision_records(state, per_episode, horizon=10)
+    assert [r["other_side"] for r in records] == [None, None, None]
+    assert records[2]["ego_speed"] is None and records[0]["ego_speed"] == 6.0
+    json.dumps(records, allow_nan=False)  # strict JSON: no NaN or inf anywhere
+    counts = summarise_collisions(records, episodes=4, horizon=10)
+    json.dumps(counts, allow_nan=False)
+    assert counts["crashes"] == 3 and counts["crash_median_ego_speed"] is None
+
+
 def test_the_summary_counts_kinds_sides_and_steps():
     state, per_episode = _scene()
     state.crashed[1] = False  # off the road instead

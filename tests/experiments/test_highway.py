@@ -386,6 +386,10 @@ def test_dagger_rounds_refine_the_actor_and_a_stopped_stage_reuses_its_rounds(
     assert "are kept" in message and "--resume" in message
     assert not (run_dir / "dagger" / "round_2.npz").exists()
     assert not (run_dir / "actor_params").exists()
+    # The next stage does not inherit what this one kept.
+    ctx.enter("critic pretraining")
+    message = interruption_message(ctx, KeyboardInterrupt())
+    assert "DAgger" not in message and "nothing of this stage was saved" in message, message
     monkeypatch.undo()
     # A round file made under other settings, or a broken one, is refused with its path.
     other = ctx.config.replace(dagger=DaggerConfig(rounds=2, episodes=4, label_noise_std=0.1))
