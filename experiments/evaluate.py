@@ -4,10 +4,11 @@ Reads the run's ``config.json``, loads the actors of its final SAC stage (by def
 newest checkpoint that loads; ``--source final`` takes the stage's final artifact, ``--policy``
 an exported policy directory), runs ``--episodes`` held-out episodes per seed with the
 deterministic policy (tanh of the mean) and prints the five metrics. ``--out`` writes them as
-JSON, ``--gif`` draws one episode, ``--collisions`` writes where each collision happened, and
-``--export`` writes each seed's actor as a policy directory (``asap_jax.policy.load_policy``
-rebuilds it from disk alone). Only the actor is built and read: no trainer, critic, optimiser
-or replay state.
+JSON, ``--gif`` draws one episode, ``--collisions`` writes where each collision happened,
+``--profile`` where along the route the agent is slow against the run's demonstrations
+(``experiments.profile``), and ``--export`` writes each seed's actor as a policy directory
+(``asap_jax.policy.load_policy`` rebuilds it from disk alone). Only the actor is built and
+read: no trainer, critic, optimiser or replay state.
 """
 
 from __future__ import annotations
@@ -57,6 +58,10 @@ class EvaluateArgs:
         collisions: write every collision's scene (``experiments.collisions``: the ego's speed,
             the step of its last skill, the nearest vehicle in its frame) as JSON here, and
             print their counts.
+        profile: write the first seed's speed profile along the route (decisions per episode,
+            mean speed and share of decisions started below 1 m/s, in 10 bins of road
+            completion) beside the expert's from the run's ``demos.npz``, as JSON here, and
+            print both.
     """
 
     run: Path
@@ -69,6 +74,7 @@ class EvaluateArgs:
     gif: Path | None = None
     export: Path | None = None
     collisions: Path | None = None
+    profile: Path | None = None
 
     def __post_init__(self):
         if not isinstance(self.episodes, int) or self.episodes < 1:
@@ -216,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{counts['crash_other_behind']}, beside {counts['crash_other_beside']}; crashes "
             f"per step of the last skill {counts['crash_step_in_skill']} -> {args.collisions}"
         )
+    if args.profile:
+        write_profile(args, cfg, skill_env, env_params, policies[0])
     if args.export:
         for s, policy in enumerate(policies):
             save_policy(
@@ -238,6 +246,45 @@ def main(argv: list[str] | None = None) -> int:
         )
         write_episode_gif(frames, args.gif, fps=4)
     return 0
+
+
+def write_profile(
+    args: EvaluateArgs, cfg: PipelineConfig, skill_env: SkillEnv, env_params: Any, policy: Policy
+) -> None:
+    """``--profile``: the policy's speed profile and the demonstrations', printed and saved."""
+    from asap_jax import demos as demos_lib
+    from experiments import profile
+
+    decisions = profile.agent_decisions(
+        skill_env,
+        env_params,
+        lambda obs, key: policy.apply(policy.params, obs, key, True),
+        jax.random.PRNGKey(args.seed),
+        args.episodes,
+        cfg.eval_max_decisions,
+    )
+    agent = profile.speed_profile(decisions)
+    expert, source = None, args.run / "demos.npz"
+    if source.exists():
+        template = skill_env.env.reset_state(jax.random.PRNGKey(0), env_params)
+        expert = profile.speed_profile(
+            profile.demo_decisions(skill_env.env, demos_lib.load(source, template))
+        )
+    else:
+        print(f"profile: {source} not found; the agent's profile only", file=sys.stderr)
+    print(profile.format_profiles(agent, expert))
+    write_json_atomic(
+        args.profile,
+        {
+            "run": str(args.run),
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "slow_mps": profile.SLOW_MPS,
+            "agent": agent,
+            "expert": expert,
+            "expert_source": str(source) if expert is not None else None,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -91,3 +91,12 @@ def test_a_checkpoint_its_final_actors_and_an_exported_policy_evaluate_alike(tmp
     expected = round(sum(s["collision"] for s in from_checkpoint["per_seed"]))
     assert len(listed["collisions"]) == listed["summary"]["collisions"] == expected
     assert listed["summary"]["episodes"] == cfg.num_seeds
+    # The speed profile: every decision of an episode in one of its bins; without the run's
+    # demonstrations, no expert profile.
+    profiled = tmp_path / "profile.json"
+    assert summary("--profile", str(profiled))["per_seed"] == from_checkpoint["per_seed"]
+    rows = json.loads(profiled.read_text())
+    assert len(rows["agent"]) == 10 and rows["expert"] is None
+    total = sum(r["decisions_per_episode"] for r in rows["agent"])
+    assert 1 <= total <= cfg.eval_max_decisions
+    assert "completion | agent" in capsys.readouterr().out
