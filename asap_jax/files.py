@@ -90,13 +90,20 @@ def _each_dict(config: Any, edit: Callable[[dict], None]) -> Any:
     return out
 
 
-def strip_added_settings(config: Any) -> Any:
+def strip_added_settings(config: Any, since: int = 0) -> Any:
     """``config`` (JSON-able) without the registered added settings that hold the value a
     configuration saved before them had in effect: what such a configuration looked like then
-    (a new object; the input is not changed)."""
+    (a new object; the input is not changed).
+
+    Args:
+        config: a JSON-able configuration.
+        since: strip only the settings registered from this one on (registration order is the
+            order they were added in, so a file written between two additions lacks exactly the
+            later ones).
+    """
 
     def strip(d: dict) -> None:
-        for name, before, applies in _ADDED_SETTINGS:
+        for name, before, applies in _ADDED_SETTINGS[since:]:
             if name in d and applies(d) and d[name] == before:
                 del d[name]
 
@@ -177,8 +184,11 @@ def check_fingerprint(
             f"{path} was written by an older version of asap-jax (no configuration "
             f"fingerprint); delete it to {redo}."
         )
-    # A file written before a registered setting existed matches the settings that reproduce it.
-    accepted = (fingerprint(sections), fingerprint(strip_added_settings(sections)))
+    # A file written before a registered setting existed (and so before every later one) matches
+    # the settings that reproduce it.
+    accepted = [fingerprint(sections)] + [
+        fingerprint(strip_added_settings(sections, since)) for since in range(len(_ADDED_SETTINGS))
+    ]
     if stored["fingerprint"] in accepted:
         return
     diff = config_diff(stored.get("config"), canonical(sections))

@@ -138,6 +138,7 @@ def road_masks(
     meters_per_px: float,
     *,
     draw_oncoming: bool = True,
+    past_end: bool = False,
 ) -> tuple[jax.Array, jax.Array]:
     """Per-pixel road and lane-line masks of an ego-centred window.
 
@@ -157,6 +158,8 @@ def road_masks(
         size_px: image side S.
         meters_per_px: ground resolution, m/px.
         draw_oncoming: also draw the oncoming carriageway's lines (static).
+        past_end: the road goes on past ``s = length`` (``BEVConfig.draw_past_end``; static):
+            every ``s < length`` below becomes no bound at all.
 
     Returns:
         ``(on_road, on_line)``, each (S, S) bool. ``on_road``: 0 <= s < length and
@@ -174,7 +177,7 @@ def road_masks(
 
     lane_width = road.lane_width
     lanes = road.num_lanes
-    along = (arc >= 0.0) & (arc < road.length)
+    along = arc >= 0.0 if past_end else (arc >= 0.0) & (arc < road.length)
     right_edge, left_edge = road_lib.edges(road)
     on_road = along & (lat >= right_edge) & (lat < left_edge)
 
@@ -201,13 +204,20 @@ def road_layer(
     meters_per_px: float,
     *,
     draw_oncoming: bool = True,
+    past_end: bool = False,
 ) -> jax.Array:
     """Channel 0: (S, S) uint8 with ``OFF_ROAD``, ``ROUTE_FILL`` and ``LANE_LINE`` on top.
 
     Arguments as ``road_masks``.
     """
     on_road, on_line = road_masks(
-        road, ego_xy, ego_heading, size_px, meters_per_px, draw_oncoming=draw_oncoming
+        road,
+        ego_xy,
+        ego_heading,
+        size_px,
+        meters_per_px,
+        draw_oncoming=draw_oncoming,
+        past_end=past_end,
     )
     level = jnp.where(on_road, ROUTE_FILL, OFF_ROAD)
     return jnp.where(on_line, LANE_LINE, level).astype(jnp.uint8)
@@ -396,7 +406,13 @@ def render_bev(
 
     if road_plane is None:
         road = road_layer(
-            state.road, ego_xy, ego_heading, size, mpp, draw_oncoming=bev.draw_oncoming
+            state.road,
+            ego_xy,
+            ego_heading,
+            size,
+            mpp,
+            draw_oncoming=bev.draw_oncoming,
+            past_end=bev.draw_past_end,
         )
     else:
         road = road_plane

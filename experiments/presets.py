@@ -49,6 +49,12 @@ register_added_setting(
     "safe_time_ahead_s", 0.0, lambda config: "conflict_margin_m" in config and "noise_std" in config
 )
 
+# The BEV could draw the road on past its end later: a saved BEV configuration without
+# ``draw_past_end`` drew the end.
+register_added_setting(
+    "draw_past_end", False, lambda config: "draw_oncoming" in config and "size_px" in config
+)
+
 PresetName = Literal["smoke", "cpu", "cpu-bev", "paper"]
 PRESETS: tuple[str, ...] = typing.get_args(PresetName)
 ScenarioName = Literal["highway", "roundabout", "intersection"]
@@ -418,13 +424,15 @@ def preset(name: str, scenario: str = "highway") -> PipelineConfig:
         )
         if name == "cpu":
             return cpu
-        bev = envs.BEVConfig(size_px=64, meters_per_px=100.0 / 64)
+        # The road goes on past its end in the image: an agent that saw the dead end 50 m
+        # ahead stopped in front of it (README: learning from the BEV).
+        bev = envs.BEVConfig(size_px=64, meters_per_px=100.0 / 64, draw_past_end=True)
         # A BEV update costs ~2x an MLP one: 20 chunks keep the preset in 90 min. The image
-        # does not show the remaining time, so the BEV keeps the original's free timeout.
+        # does not show the remaining time; the timeout penalty is the cpu preset's all the
+        # same (README: learning from the BEV).
         return cpu.replace(
             preset="cpu-bev",
             env=dataclasses.replace(cpu.env, observation="bev", bev=bev),
-            env_params=EnvParamsOverrides(),
             sac=SACConfig(architecture="patch"),
             train=dataclasses.replace(cpu_train, num_chunks=20),
         )
@@ -483,7 +491,8 @@ def junction_preset(name: str, scenario: str) -> JunctionPipelineConfig:
     env = JunctionConfig(
         scenario=scenario,
         observation=highway.env.observation,
-        bev=highway.env.bev,
+        # The lane-graph road images have no continuation to draw past a road's end.
+        bev=dataclasses.replace(highway.env.bev, draw_past_end=False),
         timeout_is_terminal=name in ("cpu", "cpu-bev"),
     )
     expert = JunctionExpertConfig(noise_std=0.1)
@@ -493,12 +502,14 @@ def junction_preset(name: str, scenario: str) -> JunctionPipelineConfig:
     train = dataclasses.replace(
         highway.train, eval_max_steps=170, eval_every_chunks=5, eval_episodes=16
     )
-    if name == "cpu":
-        # The highway cpu preset's timeout penalty and 60 RL chunks were measured on the
-        # highway only; the junctions keep the original's rewards and 30 chunks (their
-        # pipelines already take over an hour) until they are measured there.
-        train = dataclasses.replace(train, num_chunks=30)
+    if name in ("cpu", "cpu-bev"):
+        # The highway's timeout penalty did not help at the junctions (README: the pipeline on
+        # the roundabout and the intersection): they keep the original's rewards.
         base["env_params"] = EnvParamsOverrides()
+    if name == "cpu":
+        # The highway cpu preset's 60 RL chunks were measured on the highway only; the
+        # junctions keep 30 (twice as many did not teach the roundabout agent speed).
+        train = dataclasses.replace(train, num_chunks=30)
     base.update(
         demo_max_steps=1700,
         eval_max_decisions=170,

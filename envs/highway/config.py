@@ -45,6 +45,12 @@ class BEVConfig:
             broken separators and its solid far edge, beyond the centre line; lines only, no
             fill), as MetaDrive's BEV does. ``False`` draws only the ego carriageway's lines, as
             before this option existed (the dash rule of ``envs.raster`` applies either way).
+        draw_past_end: draw the road (its fill and lines) on past the road's end, as if it
+            went on. The episode ends at the arrival point, ``arrival_margin_m`` before the end,
+            so nothing else changes; what changes is that the arrival point no longer looks like
+            a dead end. MetaDrive draws the end (``False``); from 50 m before it, a 100-m
+            window shows it, and an image agent that has learnt to keep off the road's edge
+            stops in front of it. Straight highway only (the lane-graph scenarios refuse it).
     """
 
     size_px: int = 200
@@ -52,6 +58,7 @@ class BEVConfig:
     ego_history_px_per_m: float | None = None
     draw_ego: bool = True
     draw_oncoming: bool = True
+    draw_past_end: bool = False
 
     def __post_init__(self):
         validation.check_int("BEVConfig", "size_px", self.size_px, lo=8)
@@ -69,6 +76,7 @@ class BEVConfig:
         )
         validation.check_bool("BEVConfig", "draw_ego", self.draw_ego)
         validation.check_bool("BEVConfig", "draw_oncoming", self.draw_oncoming)
+        validation.check_bool("BEVConfig", "draw_past_end", self.draw_past_end)
 
     @property
     def range_m(self) -> float:

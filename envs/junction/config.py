@@ -148,6 +148,11 @@ class JunctionConfig:
             raise ValueError(str(err).replace("HighwayConfig", owner)) from err
         for name in _SHARED:  # normalised values (tuples, BEVConfig)
             object.__setattr__(self, name, getattr(shared, name))
+        if self.bev.draw_past_end:
+            raise ValueError(
+                f"{owner}: bev.draw_past_end is for the straight highway only; the lane-graph "
+                "road images end where their roads end (set it to False)."
+            )
         validation.check_int(
             owner,
             "ego_spawn_lane",

@@ -412,6 +412,21 @@ def test_road_channel_ends_where_the_road_ends():
     assert (obs[42:, :, 0] == 0).all() and (obs[:42, 12:45, 0] > 0).all()
 
 
+def test_draw_past_end_continues_the_road_beyond_its_end_and_nothing_else():
+    # The road ends 10.1 m ahead of the ego: rows whose centre f = 15.75 - 0.5 r >= 10.1 (r <= 11).
+    state = make_state(ego_pose=(489.9, 6.1, 0.0))
+    ends = np.asarray(jitted(small_config())(state))
+    goes_on = np.asarray(jitted(small_config(draw_past_end=True))(state))
+    assert (ends[:12, :, 0] == raster.OFF_ROAD).all() and (ends[12:, 12:45, 0] > 0).all()
+    # Past the end the road looks as it does before it: rows 0-11 as rows 20-31 (10 m = 20 rows
+    # before them, the dash period's multiple), fill and lines alike.
+    np.testing.assert_array_equal(goes_on[:12, :, 0], goes_on[20:32, :, 0])
+    np.testing.assert_array_equal(goes_on[12:], ends[12:])
+    np.testing.assert_array_equal(goes_on[..., 1:], ends[..., 1:])
+    with pytest.raises((TypeError, ValueError), match="draw_past_end"):
+        BEVConfig(draw_past_end=1)
+
+
 def test_ego_history_dots_and_footprint_at_the_image_centre():
     history = np.array([[100.1 - 1.02 * k, 6.1] for k in range(9, -1, -1)])
     obs = np.asarray(jitted(small_config())(make_state(ego_history=history)))

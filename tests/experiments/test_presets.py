@@ -270,22 +270,34 @@ def test_a_junction_run_saved_before_the_lane_change_closing_term_resumes_with_i
     # Its demonstrations, fingerprinted without the setting, are that configuration's.
     old_sections = demos_sections(cfg)
     del old_sections["rule_expert"]["safe_time_ahead_s"]
+    del old_sections["env"]["bev"]["draw_past_end"]  # added later still
     stored = {"fingerprint": fingerprint(old_sections), "config": old_sections}
     check_fingerprint("demos.npz", stored, demos_sections(before), redo="recollect them")
     with pytest.raises(FileValidationError, match=r"safe_time_ahead_s: missing in file, now 1\.5"):
         check_fingerprint("demos.npz", stored, demos_sections(cfg), redo="recollect them")
+    # A file written between the two additions has the later one's key missing only.
+    between = demos_sections(before)
+    del between["env"]["bev"]["draw_past_end"]
+    stored = {"fingerprint": fingerprint(between), "config": between}
+    check_fingerprint("demos.npz", stored, demos_sections(before), redo="recollect them")
 
 
-def test_only_the_highway_cpu_preset_charges_a_timeout():
-    cpu = preset("cpu")
-    assert cpu.env_params.overrides() == {"reward_timeout": -4.0}
-    assert envs.EnvParams().reward_crash < cpu.env_params.reward_timeout < 0  # a crash is worse
-    assert cpu.env.timeout_is_terminal and cpu.env.observation == "vector"  # it sees the time
-    assert cpu.train.num_chunks == 60
-    # Not measured elsewhere: the BEV (which does not show the remaining time), the junctions
-    # and the paper's setting keep the original's free timeout.
-    for other in (preset("cpu-bev"), preset("paper"), preset("smoke")):
+def test_only_the_highway_cpu_presets_charge_a_timeout_and_draw_the_road_past_its_end():
+    cpu, bev = preset("cpu"), preset("cpu-bev")
+    for p in (cpu, bev):
+        assert p.env_params.overrides() == {"reward_timeout": -4.0}, p.preset
+        assert envs.EnvParams().reward_crash < p.env_params.reward_timeout < 0  # a crash is worse
+        assert p.env.timeout_is_terminal
+    assert cpu.env.observation == "vector" and cpu.train.num_chunks == 60  # it sees the time
+    assert bev.env.bev.draw_past_end and not cpu.env.bev.draw_past_end
+    # The paper's setting keeps the original's free timeout and MetaDrive's road end; the
+    # junctions, where the penalty did not help, the original's rewards.
+    for other in (preset("paper"), preset("smoke")):
         assert other.env_params.overrides() == {}, other.preset
+        assert not other.env.bev.draw_past_end
     for scenario in ("roundabout", "intersection"):
-        junction = preset("cpu", scenario)
-        assert junction.env_params.overrides() == {} and junction.train.num_chunks == 30
+        for name in ("cpu", "cpu-bev"):
+            junction = preset(name, scenario)
+            assert junction.env_params.overrides() == {}, (scenario, name)
+            assert not junction.env.bev.draw_past_end
+        assert preset("cpu", scenario).train.num_chunks == 30

@@ -119,6 +119,7 @@ def test_skill_env_runs_reference_skills_on_the_lane_graph(world):
         (dict(max_vehicles=3), "max_vehicles"),
         (dict(dt=-0.1), "dt"),
         (dict(lanes=3), "Unknown option"),
+        (dict(bev={"draw_past_end": True}), "draw_past_end is for the straight highway"),
     ],
 )
 def test_bad_settings_fail_with_the_setting_named(overrides, match):
