@@ -55,6 +55,10 @@ register_added_setting(
     "draw_past_end", False, lambda config: "draw_oncoming" in config and "size_px" in config
 )
 
+# The shared encoder could be kept as pretrained later: a saved SAC configuration without
+# ``train_encoder`` trained it.
+register_added_setting("train_encoder", True, lambda config: "prior_kl" in config)
+
 PresetName = Literal["smoke", "cpu", "cpu-bev", "paper"]
 PRESETS: tuple[str, ...] = typing.get_args(PresetName)
 ScenarioName = Literal["highway", "roundabout", "intersection"]

@@ -52,6 +52,9 @@ class SACConfig:
         prior_kl: replace log π by the log-ratio to a frozen prior actor (needs prior params in
             the state, see `SAC.init_from`).
         max_grad_norm: optional global-norm gradient clipping (None = off, as released).
+        train_encoder: with a shared encoder, the critic loss trains it once
+            ``freeze_actor_updates`` is over (DrQ-v2's update). False keeps it as the actor
+            was pretrained for the whole run, so only the heads learn.
     """
 
     gamma: float = 0.99
@@ -66,6 +69,7 @@ class SACConfig:
     freeze_actor_updates: int = 0
     prior_kl: bool = False
     max_grad_norm: float | None = None
+    train_encoder: bool = True
 
     def __post_init__(self):
         owner = "SACConfig"
@@ -81,6 +85,7 @@ class SACConfig:
         validation.check_int(owner, "freeze_actor_updates", self.freeze_actor_updates, lo=0)
         validation.check_bool(owner, "prior_kl", self.prior_kl)
         num("max_grad_norm", self.max_grad_norm, lo=0.0, lo_open=True, allow_none=True)
+        validation.check_bool(owner, "train_encoder", self.train_encoder)
 
 
 @struct.dataclass
@@ -334,7 +339,7 @@ def make_sac(
         if shared:  # the shared encoder is part of the actor's input: frozen with it
             encoder_grads = critic_grads["params"]["encoder"]
             zeros = jax.tree.map(jnp.zeros_like, encoder_grads)
-            masked = keep_if_frozen(encoder_grads, zeros)
+            masked = keep_if_frozen(encoder_grads, zeros) if config.train_encoder else zeros
             critic_grads = networks.with_encoder(critic_grads, {"params": {"encoder": masked}})
         critic_params, critic_opt_state = _apply(
             critic_opt, critic_grads, state.critic_opt_state, state.critic_params

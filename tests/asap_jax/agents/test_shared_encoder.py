@@ -161,6 +161,24 @@ def test_frozen_actor_freezes_the_shared_encoder_but_not_the_heads():
     assert _max_diff(_encoder(thawed.actor_params), _encoder(thawed.critic_params)) == 0.0
 
 
+def test_an_encoder_kept_as_pretrained_stays_put_while_heads_and_actor_learn():
+    sac = _sac(train_encoder=False)
+    state = fast_jit(sac.init)(jax.random.key(0))
+    update = jax.jit(sac.update)
+    new = state
+    for i in range(3):
+        new, metrics = update(new, _batch(i), jax.random.key(i))
+        assert float(metrics["actor_frozen"]) == 0.0
+    for params in (new.critic_params, new.actor_params):
+        assert _max_diff(_encoder(params), _encoder(state.critic_params)) == 0.0
+    assert (
+        _max_diff(new.critic_params["params"]["heads"], state.critic_params["params"]["heads"]) > 0
+    )
+    assert _max_diff(new.actor_params, state.actor_params) > 0
+    with pytest.raises((TypeError, ValueError), match="train_encoder"):
+        SACConfig(train_encoder="no")
+
+
 def test_init_from_shares_the_given_encoder():
     sac = _sac()
     init = fast_jit(sac.init)
