@@ -144,14 +144,19 @@ def test_update_trains_the_encoder_and_the_actor_copy_follows():
     assert action.shape == (BATCH, ACTION_SIZE)
 
 
-def test_frozen_actor_freezes_the_shared_encoder_but_not_the_heads():
-    sac = _sac(freeze_actor_updates=2)
+def _updated(sac, updates: int, frozen: float):
+    """The fresh state, the state after ``updates`` updates, and the jitted update."""
     state = fast_jit(sac.init)(jax.random.key(0))
     update = jax.jit(sac.update)
     new = state
-    for i in range(2):
+    for i in range(updates):
         new, metrics = update(new, _batch(i), jax.random.key(i))
-        assert float(metrics["actor_frozen"]) == 1.0
+        assert float(metrics["actor_frozen"]) == frozen
+    return state, new, update
+
+
+def test_frozen_actor_freezes_the_shared_encoder_but_not_the_heads():
+    state, new, update = _updated(_sac(freeze_actor_updates=2), 2, frozen=1.0)
     assert _max_diff(_encoder(new.critic_params), _encoder(state.critic_params)) == 0.0
     assert _max_diff(new.actor_params, state.actor_params) == 0.0
     heads = new.critic_params["params"]["heads"]
@@ -162,13 +167,7 @@ def test_frozen_actor_freezes_the_shared_encoder_but_not_the_heads():
 
 
 def test_an_encoder_kept_as_pretrained_stays_put_while_heads_and_actor_learn():
-    sac = _sac(train_encoder=False)
-    state = fast_jit(sac.init)(jax.random.key(0))
-    update = jax.jit(sac.update)
-    new = state
-    for i in range(3):
-        new, metrics = update(new, _batch(i), jax.random.key(i))
-        assert float(metrics["actor_frozen"]) == 0.0
+    state, new, _ = _updated(_sac(train_encoder=False), 3, frozen=0.0)
     for params in (new.critic_params, new.actor_params):
         assert _max_diff(_encoder(params), _encoder(state.critic_params)) == 0.0
     assert (
