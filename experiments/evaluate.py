@@ -173,6 +173,19 @@ def main(argv: list[str] | None = None) -> int:
         EvaluateArgs, args=argv, prog="python -m experiments.evaluate", description=__doc__
     )
     try:
+        return _evaluate(args)
+    except KeyboardInterrupt:
+        print(
+            "interrupted: the outputs written so far are complete (each file is written "
+            "atomically), the others were not written; rerun the command to make them",
+            file=sys.stderr,
+        )
+        return 130
+
+
+def _evaluate(args: EvaluateArgs) -> int:
+    """``main`` after the command line is read."""
+    try:
         cfg = load_config(args.run)
         env, env_params = cfg.make_env()
         skill_env = SkillEnv(env, skill=cfg.skill, horizon=cfg.horizon)
@@ -265,13 +278,13 @@ def write_profile(
     )
     agent = profile.speed_profile(decisions)
     expert, source = None, args.run / "demos.npz"
-    if source.exists():
-        template = skill_env.env.reset_state(jax.random.PRNGKey(0), env_params)
-        expert = profile.speed_profile(
-            profile.demo_decisions(skill_env.env, demos_lib.load(source, template))
-        )
+    template = skill_env.env.reset_state(jax.random.PRNGKey(0), env_params)
+    try:
+        demos = demos_lib.load(source, template)
+    except FileValidationError as err:  # missing, corrupt or another environment's
+        print(f"profile: {err} The agent's profile only.", file=sys.stderr)
     else:
-        print(f"profile: {source} not found; the agent's profile only", file=sys.stderr)
+        expert = profile.speed_profile(profile.demo_decisions(skill_env.env, demos))
     print(profile.format_profiles(agent, expert))
     write_json_atomic(
         args.profile,

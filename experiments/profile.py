@@ -102,10 +102,14 @@ def speed_profile(
         One row per bin: ``completion_lo``, ``completion_hi``, ``decisions_per_episode`` (mean
         over all episodes, so the rows add up to the mean episode length in decisions),
         ``mean_speed`` (m/s, None for an empty bin) and ``slow_fraction`` (None when empty).
+        A decision whose speed or completion is not finite (a diverged scene) is in no bin:
+        the rows then add up to less than the episode length, and no row holds a NaN.
     """
+    raw_speed = np.asarray(decisions["speed"], np.float64)
+    raw_completion = np.asarray(decisions["completion"], np.float64)
     alive = np.asarray(decisions["alive"], bool)
-    speed = np.asarray(decisions["speed"], np.float64)[alive]
-    completion = np.asarray(decisions["completion"], np.float64)[alive]
+    kept = alive & np.isfinite(raw_speed) & np.isfinite(raw_completion)
+    speed, completion = raw_speed[kept], raw_completion[kept]
     episodes = alive.shape[1]
     index = np.clip((completion * bins).astype(int), 0, bins - 1)
     rows = []

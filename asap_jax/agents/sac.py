@@ -325,10 +325,15 @@ def make_sac(
             return jax.tree.map(lambda n, o: jnp.where(frozen, o, n), new, old)
 
         # 1. critic step against the soft target from the online actor's a' ~ π(·|s').
+        critic_in = state.critic_params
+        if shared and not config.train_encoder:
+            # A kept encoder gets no gradient: XLA drops its backward pass from the update.
+            frozen_encoder = jax.lax.stop_gradient(critic_in["params"]["encoder"])
+            critic_in = networks.with_encoder(critic_in, {"params": {"encoder": frozen_encoder}})
         (critic_loss, (q, target, feature)), critic_grads = jax.value_and_grad(
             losses.critic_loss, has_aux=True
         )(
-            state.critic_params,
+            critic_in,
             state.target_critic_params,
             state.actor_params,
             prior,

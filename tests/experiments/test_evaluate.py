@@ -100,3 +100,17 @@ def test_a_checkpoint_its_final_actors_and_an_exported_policy_evaluate_alike(tmp
     total = sum(r["decisions_per_episode"] for r in rows["agent"])
     assert 1 <= total <= cfg.eval_max_decisions
     assert "completion | agent" in capsys.readouterr().out
+    # A corrupt demonstration file costs the expert's profile only, with the reason.
+    (run / "demos.npz").write_bytes(b"broken")
+    summary("--profile", str(profiled))
+    assert json.loads(profiled.read_text())["expert"] is None
+    assert "demos.npz is not a readable" in capsys.readouterr().err
+
+
+def test_ctrl_c_ends_in_a_message_and_status_130(tmp_path, monkeypatch, capsys):
+    def stopped(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate, "_evaluate", stopped)
+    assert evaluate.main(["--run", str(tmp_path)]) == 130
+    assert "interrupted: the outputs written so far are complete" in capsys.readouterr().err

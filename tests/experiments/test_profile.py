@@ -25,7 +25,13 @@ def test_decisions_fall_in_their_completion_bins_and_ended_episodes_count_nothin
     assert rows[1]["mean_speed"] == pytest.approx(4.0) and rows[1]["slow_fraction"] == 0.0
     empty = speed_profile(decisions, bins=4)[1]  # completion 0.25-0.5: nobody
     assert empty["decisions_per_episode"] == 0.0 and empty["mean_speed"] is None
-    assert "-" in format_profiles(speed_profile(decisions, bins=4), None)
+    table = format_profiles(speed_profile(decisions, bins=4), None).splitlines()
+    assert table[2].split("|")[1].split() == ["0.0", "-", "-"]  # the empty bin, 0.25-0.5
+    # A diverged decision (NaN speed or completion) falls in no bin and leaves no NaN.
+    decisions["speed"][1, 0], decisions["completion"][2, 0] = np.nan, np.inf
+    rows = speed_profile(decisions, bins=2)
+    assert [r["decisions_per_episode"] for r in rows] == [1.0, 0.0]
+    assert rows[1]["mean_speed"] is None and rows[0]["mean_speed"] == pytest.approx(2.25)
 
 
 class _Ego(NamedTuple):
